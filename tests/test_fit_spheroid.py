@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 
 from pomona.errors import FitError, InputError
-from pomona.fit import APPLE3D, SpheroidFit, fit_sphere_ransac, fit_spheroid, spheroid_residuals
+from pomona.fit import (
+    APPLE3D,
+    SpheroidFit,
+    fit_sphere_ransac,
+    fit_spheroid,
+    max_width_factor,
+    measure_fruit,
+    spheroid_residuals,
+)
 from pomona.synth.partial import fruit_cloud, random_rotation
 from pomona.synth.shapes import FruitShape
 
@@ -60,7 +68,8 @@ def test_recovers_full_spheroid(a, c):
     assert f.center.shape == (3,) and f.axis.shape == (3,)
     assert abs(f.equatorial - a) < 1e-4 and abs(f.polar - c) < 1e-4
     assert f.aspect == pytest.approx(c / a, abs=0.005)
-    assert f.diameter == pytest.approx(2 * f.equatorial)
+    assert f.diameter == pytest.approx(2 * f.equatorial * max_width_factor(f.taper))
+    assert abs(f.taper) < 0.01
     assert abs(abs(f.axis @ rot[:, 2]) - 1.0) < 1.5e-4  # about 1 degree
     assert np.linalg.norm(f.center - C0) < 1e-4
     assert f.rmse == pytest.approx(0.0003, rel=0.15)
@@ -102,8 +111,8 @@ def test_prior_decides_when_data_cannot():
 @pytest.mark.parametrize(("shape", "comp", "seed"), [("B", 1.0, 31), ("B", 0.5, 32)])
 def test_flattened_apple_from_synth(shape, comp, seed):
     """Shape B (flattened, deep cavities) with noise and leaves: the sphere is mm off, the
-    spheroid's equatorial diameter within 0.6 mm of the true maximum cross-section, its aspect
-    near B's 0.78, and its axis the stem axis."""
+    spheroid's diameter within 0.6 mm of the true maximum cross-section, its axis the stem axis,
+    and on the whole fruit its aspect near B's 0.78 with no taper."""
     fc = fruit_cloud(
         shape,
         3000,
@@ -118,7 +127,8 @@ def test_flattened_apple_from_synth(shape, comp, seed):
     f = fit_spheroid(q, s.center, s.radius, loss_scale=max(s.rmse, 0.0015))
     truth = fc.truth[0].max_diameter
     assert abs(f.diameter - truth) < 0.0006
-    assert f.aspect == pytest.approx(0.78, abs=0.04)
+    if comp == 1.0:  # from half a fruit, aspect and taper trade off (one pole seen)
+        assert f.aspect == pytest.approx(0.78, abs=0.04) and abs(f.taper) < 0.05
     assert abs(f.axis @ fc.truth[0].rotation[:, 2]) > np.cos(np.radians(5))
     if comp == 1.0:
         assert abs(s.diameter - truth) > 0.002
@@ -173,3 +183,79 @@ def test_bad_input_errors():
         fit_spheroid(p, C0, 0.04, aspect_prior=(0.0, 0.0))
     with pytest.raises(InputError, match="axes0"):
         fit_spheroid(p, C0, 0.04, axes0=np.zeros((2, 3)))
+    with pytest.raises(InputError, match="taper_sigma"):
+        fit_spheroid(p, C0, 0.04, taper_sigma=0.0)
+
+
+def tapered_points(n, a, c, t, rot, center, noise, *, rng=0):
+    """(n, 3) points on ``rho = a (1 + t z / c) sqrt(1 - z^2 / c^2)`` (axis ``rot[:, 2]``),
+    roughly uniform by polar angle, with Gaussian noise along the surface normal."""
+    rng = np.random.default_rng(rng)
+    u = np.cos(rng.uniform(0.0, np.pi, n))
+    phi = rng.uniform(0.0, 2 * np.pi, n)
+    rho = a * (1 + t * u) * np.sqrt(1 - u * u)
+    p = np.stack([rho * np.cos(phi), rho * np.sin(phi), c * u], axis=1)
+    # Normal from the gradient of rho^2 / (a g)^2 + z^2 / c^2 (g = 1 + t z / c).
+    g = 1 + t * u
+    drho = rho / (a * g) ** 2
+    dz = u / c - rho**2 * t / (c * a * a * g**3)
+    nrm = np.stack([drho * np.cos(phi), drho * np.sin(phi), dz], axis=1)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    p = p + rng.normal(0.0, noise, n)[:, None] * nrm
+    return p @ rot.T + center
+
+
+def test_residuals_zero_on_tapered_surface():
+    p = tapered_points(300, 0.035, 0.037, 0.15, np.eye(3), C0, 0.0)
+    res = spheroid_residuals(p, C0, np.array([0.0, 0.0, 1.0]), 0.035, 0.037, 0.15)
+    assert np.abs(res).max() < 1e-12
+    # a point 1 mm outside along the normal at the equator reads 1 mm
+    q = C0 + np.array([[0.036, 0.0, 0.0]])
+    assert spheroid_residuals(q, C0, np.array([0.0, 0.0, 1.0]), 0.035, 0.037, 0.15)[0] == (
+        pytest.approx(0.001, rel=0.02)
+    )
+
+
+def test_max_width_factor_is_the_widest_section():
+    u = np.linspace(-1, 1, 200001)
+    for t in (0.0, 0.05, 0.14, -0.3):
+        assert max_width_factor(t) == pytest.approx(((1 + t * u) * np.sqrt(1 - u * u)).max(), 1e-9)
+
+
+def test_recovers_tapered_fruit():
+    """A conical fruit (taper 0.15, broad towards +axis): taper to 0.02, the maximum
+    cross-section to 0.2 mm, the axis with its sign; a plain spheroid (taper held at 0) is
+    worse on the half seen from the side."""
+    rot = random_rotation(11)
+    a, c, t = 0.036, 0.038, 0.15
+    truth = 2 * a * max_width_factor(t)
+    p = tapered_points(1500, a, c, t, rot, C0, 0.0003, rng=12)
+    f = fit_spheroid(p, p.mean(axis=0), 0.036, loss_scale=0.0005)
+    assert f.taper * np.sign(f.axis @ rot[:, 2]) == pytest.approx(t, abs=0.02)
+    assert abs(f.diameter - truth) < 2e-4
+    assert abs(f.axis @ rot[:, 2]) > np.cos(np.radians(2))
+    assert 0 < f.diameter_std < 1e-4 and f.mode_std < 1e-4
+
+
+def test_mode_ambiguity_is_stated():
+    """A quarter of the tall, tapered apple C seen from the side fits an oblate spheroid about a
+    perpendicular axis about as well as the right prolate one (seed 1001: the wrong one wins by
+    a hair, +7 mm): ``mode_std`` says so, and covers the error; a whole fruit has none."""
+    fc = fruit_cloud(
+        "C",
+        3000,
+        completeness=0.25,
+        noise_sigma=0.0005,
+        outlier_fraction=0.1,
+        rotation="random",
+        rng=1001,
+    )
+    q, s = near_points(fc, 0)
+    f = fit_spheroid(q, s.center, s.radius, loss_scale=max(s.rmse, 0.0015))
+    assert f.mode_std > 0.003
+    m = measure_fruit(fc.points, APPLE3D, rng=1)
+    assert m.method == "spheroid"
+    assert abs(m.diameter - fc.truth[0].max_diameter) < 2.0 * m.diameter_std
+    whole = spheroid_points(1000, 0.038, 0.033, random_rotation(13), C0, 0.0005, rng=14)
+    g = fit_spheroid(whole, whole.mean(axis=0), 0.036, loss_scale=0.001)
+    assert g.mode_std < 2e-4

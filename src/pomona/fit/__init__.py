@@ -7,7 +7,8 @@ Public API:
 - :data:`COMPOSITION`, :func:`detect_spheres` (several touching spheres)
 - :class:`FruitSize`, :func:`measure_fruit` (maximum cross-section diameter: spheroid, ellipsoid
   or sphere)
-- :class:`SpheroidFit`, :func:`fit_spheroid` (the default shape model behind ``measure_fruit``)
+- :class:`SpheroidFit`, :func:`fit_spheroid` (the default shape model behind ``measure_fruit``:
+  a spheroid with a taper)
 - :class:`EllipsoidFit`, :func:`fit_ellipsoid` (the earlier shape model, ``model="ellipsoid"``)
 """
 
@@ -16,7 +17,7 @@ from pomona.fit.measure import FruitSize, measure_fruit, sphere_coverage
 from pomona.fit.multi import COMPOSITION, detect_spheres
 from pomona.fit.ransac import APPLE3D, RansacParams, fit_sphere_ransac
 from pomona.fit.sphere import SphereFit, fit_sphere_lsq, sphere_residuals
-from pomona.fit.spheroid import SpheroidFit, fit_spheroid, spheroid_residuals
+from pomona.fit.spheroid import SpheroidFit, fit_spheroid, max_width_factor, spheroid_residuals
 
 __all__ = [
     "APPLE3D",
@@ -31,6 +32,7 @@ __all__ = [
     "fit_sphere_lsq",
     "fit_sphere_ransac",
     "fit_spheroid",
+    "max_width_factor",
     "measure_fruit",
     "sphere_coverage",
     "sphere_residuals",

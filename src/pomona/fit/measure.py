@@ -11,22 +11,23 @@ large. :func:`measure_fruit` therefore:
    for a cap: a cap of area fraction ``f`` has mean resultant ``1 - f``; low for a flattened
    fruit whose poles lie outside that band, ~0.85 for a complete shape B);
 3. where coverage is at least ``min_coverage``, fits a shape model to the points near the sphere:
-   by default a spheroid with a Gaussian prior on its aspect (:func:`pomona.fit.fit_spheroid`;
-   6 parameters, determined on half or a quarter of a fruit) whose equatorial diameter is the
-   size; or, with ``model="ellipsoid"``, the earlier free ellipsoid (9 parameters, weak prior
-   towards a sphere; under-determined and biased high below about 3/4 of a fruit), whose size is
-   twice the larger of the two semi-axes perpendicular to the most distinct axis;
+   by default a tapered spheroid with Gaussian priors on its aspect and taper
+   (:func:`pomona.fit.fit_spheroid`; 7 parameters, determined on half or a quarter of a fruit)
+   whose maximum cross-section is the size; or, with ``model="ellipsoid"``, the earlier free
+   ellipsoid (9 parameters, weak prior towards a sphere; under-determined and biased high below
+   about 3/4 of a fruit), whose size is twice the larger of the two semi-axes perpendicular to
+   the most distinct axis;
 4. falls back to the sphere's diameter when coverage is low, the model is implausible (aspect
    outside [0.55, 1.8], centre far from the sphere's) or too uncertain.
 
-The uncertainty of the spheroid estimate adds, in quadrature to the posterior standard error, a
-shape-model term for what a spheroid cannot represent (cavities, taper, a lopsided body, and the
-ambiguity of a small cap, which an oblate spheroid about one axis and a prolate one about another
-fit about equally well): ``0.25 mm * max(1, (0.5 / coverage) ** 3)``, i.e. 0.25 mm from half a
-fruit up, 2 mm at a quarter. It was set from the spread of the errors on synthetic apples A-D
-(seeds other than the benchmark's): about 0.1-0.5 mm RMS from 1/2 to 1 (0.8 mm for the tapered C
-at 1/2, whose side views are sometimes fitted in the wrong mode), 1-4 mm at 1/4, where the
-spheroid also reads about +1 mm large on average (+3 mm for C), and 4-9 mm at 0.15. The sphere's diameter gets
+The uncertainty of the spheroid estimate adds, in quadrature to the posterior standard error,
+the spread of the fit's near-equal modes (``SpheroidFit.mode_std``: a small cap can fit an oblate
+spheroid about one axis and a prolate one about another about equally well) and a shape-model
+term for what the model cannot represent (cavities, a lopsided body):
+``0.25 mm * max(1, (0.5 / coverage) ** 3)``, i.e. 0.25 mm from half a fruit up, 2 mm at a
+quarter. It was set from the spread of the errors on synthetic apples A-D (seeds other than the
+benchmark's): about 0.1-0.5 mm RMS from 1/2 to 1, 0.5-3 mm at 1/4, and 4-9 mm at 0.15.
+The sphere's diameter gets
 ``2 mm * max(1, (0.5 / coverage) ** 1.5)`` the same way (a sphere is 1-3 mm off a whole apple A-D
 and several mm off a quarter of one).
 """
@@ -81,8 +82,8 @@ class FruitSize:
         method: the estimate used: "spheroid", "ellipsoid" or "sphere".
         coverage: fraction of the fruit's sphere covered by the inliers (0..1, cap equivalent).
         stem_axis: (3,) unit vector, the estimated stem axis (spheroid or ellipsoid, else None).
-        semi_axes: (3,) metres, the model's semi-axes, largest first (spheroid: the equatorial
-            one twice and the polar one; ellipsoid: its three), or None for the sphere.
+        semi_axes: (3,) metres, the model's semi-axes, largest first (spheroid: half the
+            maximum cross-section twice and the polar one; ellipsoid: its three), or None for the sphere.
         reason: why this estimate was used (e.g. "coverage 0.24 < 0.40").
     """
 
@@ -221,18 +222,18 @@ def _spheroid_size(
             fallback,
             f"implausible spheroid (aspect {sph.aspect:.2f}, centre shift {shift:.4f} m)",
         )
-    stat = 2.0 * sph.equatorial_std
+    stat = sph.diameter_std
     if not np.isfinite(stat) or stat > max_diameter_std:
         return _with_reason(fallback, f"spheroid too uncertain (diameter std {stat * 1e3:.1f} mm)")
     return FruitSize(
         sphere=sphere,
         center=sph.center,
         diameter=sph.diameter,
-        diameter_std=float(np.hypot(stat, spheroid_model_std(coverage))),
+        diameter_std=float(np.sqrt(stat**2 + sph.mode_std**2 + spheroid_model_std(coverage) ** 2)),
         method="spheroid",
         coverage=coverage,
         stem_axis=sph.axis.copy(),
-        semi_axes=np.array(sorted([sph.equatorial, sph.equatorial, sph.polar], reverse=True)),
+        semi_axes=np.array(sorted([sph.diameter / 2, sph.diameter / 2, sph.polar], reverse=True)),
         reason=f"coverage {coverage:.2f} >= {min_coverage:.2f}, aspect {sph.aspect:.2f}",
     )
 
