@@ -131,6 +131,23 @@ def test_touching_pair_split_by_shape():
     assert len(merged) == 1
 
 
+def test_bridge_pieces_do_not_chain_two_fruits_together():
+    """Two fruits joined by a red bridge (a branch, or a third fruit's sliver) with small bumps
+    on it: the watershed's small bridge pieces merge into a neighbour, but must not chain both
+    fruits into one instance (which then fails compactness and is lost altogether)."""
+    img, _ = scene([((60, 120), 20), ((250, 120), 20)], seed=7)
+    rng = np.random.default_rng(7)
+    bridge = np.zeros((H, W), bool)
+    bridge[114:127, 60:251] = True
+    for x in (110, 155, 200):
+        bridge |= disc((x, 120), 10)
+    paint(img, bridge & ~disc((60, 120), 20) & ~disc((250, 120), 20), RED, rng)
+    inst = ColorSegmenter(rng=0).segment(img)
+    owners = [[k for k, i in enumerate(inst) if i.mask[120, x]] for x in (60, 250)]
+    assert all(len(o) == 1 for o in owners), owners
+    assert owners[0] != owners[1]
+
+
 def sphere_depth(fruits, depths, f_px=500.0, background=2.5):
     """(H, W) depth in metres: background plane and spheres (front-first, as in scene())."""
     z = np.full((H, W), background)

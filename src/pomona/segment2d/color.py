@@ -473,10 +473,12 @@ class ColorSegmenter:
                 zb = _median_depth(depth, labels == b)
                 if np.isfinite(za) and np.isfinite(zb) and abs(za - zb) > cfg.depth_jump_m:
                     continue
-            if v > cfg.merge_ratio * min(peak[a], peak[b]):
-                ra, rb = find(a), find(b)
-                if ra != rb:
-                    parent[rb] = ra
+            ra, rb = find(a), find(b)
+            # Compare with the groups' peaks, not the two pieces': a small piece on a bridge
+            # between two fruits must not chain them into one.
+            if ra != rb and v > cfg.merge_ratio * min(peak[ra], peak[rb]):
+                parent[rb] = ra
+                peak[ra] = max(peak[ra], peak[rb])
         out = labels.copy()
         for k in ids:
             r = find(k)
