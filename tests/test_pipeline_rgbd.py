@@ -110,3 +110,31 @@ def test_stated_uncertainties_are_honest(scene):
                 z.append((f.estimate.diameter - t["diameter_m"]) / f.estimate.diameter_std)
     rms = float(np.sqrt(np.mean(np.square(z))))
     assert len(z) >= 30 and 0.5 < rms < 1.6, rms
+
+
+def test_truths_without_depth_are_not_asked_for(scene, tmp_path):
+    """truth.json records each fruit's visible pixels with a depth reading; a truth with depth on
+    under 10 % of them (outside the depth camera's view) is ignored, and only then."""
+    import json
+
+    doc = json.loads((scene / "truth.json").read_text())
+    frame = doc["frames"][0]
+    ids = cv2.imread(str(scene / frame["instances"]), cv2.IMREAD_UNCHANGED)
+    depth = cv2.imread(str(scene / frame["depth"]), cv2.IMREAD_UNCHANGED)
+    shown = [t for t in frame["fruits"] if t["visible_pixels"] >= 20]
+    for t in shown:
+        assert t["depth_pixels"] == np.count_nonzero((ids == t["id"]) & (depth > 0))
+    _, before, _ = read_truth(scene / "truth.json")
+    k = next(
+        i
+        for i, t in enumerate(frame["fruits"])
+        if t in shown and not before[frame["name"]].ignore[i]
+    )
+    frame["fruits"][k]["depth_pixels"] = int(0.05 * frame["fruits"][k]["visible_pixels"])
+    path = tmp_path / "truth.json"
+    path.write_text(json.dumps(doc))
+    _, after, _ = read_truth(path)
+    changed = after[frame["name"]].ignore != before[frame["name"]].ignore
+    assert np.flatnonzero(changed).tolist() == [k]
+    _, kept, _ = read_truth(path, min_depth_fraction=0.0)
+    assert np.array_equal(kept[frame["name"]].ignore, before[frame["name"]].ignore)

@@ -34,6 +34,13 @@ def register(subparsers) -> None:
         default=None,
         help="ignore truths with less of their silhouette visible (0.1)",
     )
+    p.add_argument(
+        "--min-depth-fraction",
+        type=float,
+        default=None,
+        help="ignore truths with a depth reading on less of their visible pixels (0.1): "
+        "outside the depth camera's view or in a depth hole",
+    )
     p.add_argument("--json", action="store_true", help="print the evaluation as JSON")
     p.set_defaults(func=run)
 
@@ -59,21 +66,31 @@ def evaluate_run(
     iou: float = 0.5,
     min_visible_px: int | None = None,
     min_visible_fraction: float | None = None,
+    min_depth_fraction: float | None = None,
     report_title: str | None = None,
 ):
     """Evaluate, write ``evaluation.json`` and ``pr_curve.png`` beside the results, add the
     evaluation to the run's ``report.html`` (where the run has one); return the metrics.
 
-    ``min_visible_px`` / ``min_visible_fraction``: truths less visible are ignored (defaults of
-    :func:`pomona.eval.io.read_truth`)."""
+    ``min_visible_px`` / ``min_visible_fraction`` / ``min_depth_fraction``: truths less visible,
+    or with depth on less of them, are ignored (defaults of :func:`pomona.eval.io.read_truth`)."""
     from pomona.eval.fruits import evaluate_fruits, plot_pr
-    from pomona.eval.io import MIN_VISIBLE_FRACTION, MIN_VISIBLE_PX, read_predictions, read_truth
+    from pomona.eval.io import (
+        MIN_DEPTH_FRACTION,
+        MIN_VISIBLE_FRACTION,
+        MIN_VISIBLE_PX,
+        read_predictions,
+        read_truth,
+    )
     from pomona.io.atomic import write_json_atomic
     from pomona.io.results import to_jsonable
 
     vis_px = MIN_VISIBLE_PX if min_visible_px is None else min_visible_px
     vis_frac = MIN_VISIBLE_FRACTION if min_visible_fraction is None else min_visible_fraction
-    names, truths, _doc = read_truth(truth, min_visible_px=vis_px, min_visible_fraction=vis_frac)
+    depth_frac = MIN_DEPTH_FRACTION if min_depth_fraction is None else min_depth_fraction
+    names, truths, _doc = read_truth(
+        truth, min_visible_px=vis_px, min_visible_fraction=vis_frac, min_depth_fraction=depth_frac
+    )
     shapes = {n: (t.masks.shape[1:] if t.masks is not None else None) for n, t in truths.items()}
     preds = read_predictions(out, names, shapes)
     metrics = evaluate_fruits(preds, [truths[n] for n in names], match=match, iou_threshold=iou)
@@ -84,6 +101,7 @@ def evaluate_run(
         "iou": iou,
         "min_visible_px": vis_px,
         "min_visible_fraction": vis_frac,
+        "min_depth_fraction": depth_frac,
     }
     write_json_atomic(folder / "evaluation.json", to_jsonable(doc))
     plot_pr(metrics, folder / "pr_curve.png")
@@ -112,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
         iou=args.iou,
         min_visible_px=args.min_visible_px,
         min_visible_fraction=args.min_visible_fraction,
+        min_depth_fraction=args.min_depth_fraction,
     )
     if args.json:
         print(json.dumps(to_jsonable(m.as_dict()), indent=2))

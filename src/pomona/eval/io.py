@@ -30,6 +30,8 @@ def _masks(rles: list, shape: tuple[int, int] | None) -> np.ndarray | None:
 # Truths less visible than this are not asked for (see read_truth).
 MIN_VISIBLE_PX = 20
 MIN_VISIBLE_FRACTION = 0.1
+# Truths with a depth reading on less of their visible pixels than this are not asked for.
+MIN_DEPTH_FRACTION = 0.1
 
 
 def read_truth(
@@ -37,13 +39,17 @@ def read_truth(
     *,
     min_visible_px: int = MIN_VISIBLE_PX,
     min_visible_fraction: float = MIN_VISIBLE_FRACTION,
+    min_depth_fraction: float = MIN_DEPTH_FRACTION,
 ) -> tuple[list[str], dict[str, FrameTruth], dict]:
     """Frame names, each frame's :class:`FrameTruth` and the raw document of a ``truth.json``.
 
     Truths with fewer than ``min_visible_px`` visible pixels or under ``min_visible_fraction``
     of their silhouette visible are ignored (COCO-style: finding one is no false positive,
     missing one no false negative): a sliver of a fruit behind leaves is not a fair demand on
-    any detector. Fully hidden truths are always ignored.
+    any detector. So are truths with a depth reading on under ``min_depth_fraction`` of their
+    visible pixels (where the truth records ``depth_pixels``): a fruit outside the depth
+    camera's field of view (an Azure Kinect's colour image is wider than its depth image) or in
+    a hole of the depth image cannot be located in 3D. Fully hidden truths are always ignored.
     """
     p = Path(path)
     try:
@@ -76,6 +82,8 @@ def read_truth(
                     [
                         int(t.get("visible_pixels", 1)) < max(min_visible_px, 1)
                         or float(t.get("visible_fraction", 1.0)) < min_visible_fraction
+                        or int(t.get("depth_pixels", t.get("visible_pixels", 1)))
+                        < min_depth_fraction * int(t.get("visible_pixels", 1))
                         for t in fr
                     ],
                     bool,

@@ -23,6 +23,7 @@ Layout written by :func:`write_rgbd_dataset` (``DIR``)::
                  "fruits": [{"id", "kind", "shape", "cultivar", "center_world", "center_cam",
                              "origin_world", "diameter_m", "diameter_mm", "bbox_xyxy" (or null), "visible_pixels",
                              "full_pixels", "visible_fraction", "occlusion", "truncated",
+                             "depth_pixels": visible pixels with a sensor depth reading,
                              "mask_rle": COCO compressed RLE of the visible mask (or null)}]}]}
 
 A fruit's ``center_*`` is its middle (the centre of its body's bounding box in its own frame,
@@ -127,11 +128,19 @@ def scene_truth_json(scene: Scene) -> dict:
     }
 
 
-def frame_truth_json(truth: FrameTruth, instance_ids: np.ndarray) -> dict:
+def frame_truth_json(
+    truth: FrameTruth, instance_ids: np.ndarray, depth_m: np.ndarray | None = None
+) -> dict:
+    """A frame's ``truth.json`` entry; with the sensor's ``depth_m`` (H, W metres, 0 missing),
+    each fruit also gets ``depth_pixels``: its visible pixels with a depth reading (a fruit
+    outside the depth camera's view, or in a hole of the depth image, has none)."""
     rows = []
+    valid = depth_m > 0 if depth_m is not None else None
     for t in truth.fruits:
         d = _fruit_truth_json(t)
         d["mask_rle"] = encode_rle(instance_ids == t.id) if t.visible_pixels else None
+        if valid is not None:
+            d["depth_pixels"] = int(np.count_nonzero(valid & (instance_ids == t.id)))
         rows.append(d)
     return {
         "touching_pairs": [list(p) for p in truth.touching_pairs],
@@ -172,7 +181,7 @@ def write_rgbd_dataset(out_dir: str | Path, spec: RGBDDatasetSpec) -> dict:
         _, buf = cv2.imencode(".png", r.instance_ids.astype(np.uint16))
         write_bytes_atomic(out / "instances" / f"{name}.png", buf.tobytes())
         truth = frame_truth(scene, r)
-        fj = frame_truth_json(truth, r.instance_ids)
+        fj = frame_truth_json(truth, r.instance_ids, sf.depth_m)
         cam_from_world = np.linalg.inv(pose)
         frames.append(
             {
