@@ -148,7 +148,10 @@ def run_fit(args: argparse.Namespace) -> int:
         f"Single fruits: {args.points} points each, noise {args.noise_mm:g} mm, "
         "2 occluders, 10 % outliers; pomona fit --method auto"
     )
-    head = f"{'shape':<12} {'seen':>5}  {'truth [mm]':>10}  {'estimate':>8}  {'error':>6}  method"
+    head = (
+        f"{'shape':<12} {'seen':>5}  {'truth [mm]':>10}  {'estimate':>8}  {'+-std':>5}  "
+        f"{'error':>6}  method"
+    )
     print(head)
     print("-" * len(head))
     errors: list[float] = []
@@ -162,13 +165,16 @@ def run_fit(args: argparse.Namespace) -> int:
             try:
                 (rec,), _ = fit_cloud(cloud.points, opts)
             except FitError as exc:
-                print(f"{name:<12} {c:5.0%}  {truth:10.1f}  {'-':>8}  {'-':>6}  failed: {exc}")
+                print(
+                    f"{name:<12} {c:5.0%}  {truth:10.1f}  {'-':>8}  {'-':>5}  {'-':>6}  "
+                    f"failed: {exc}"
+                )
                 continue
             err = rec["diameter_mm"] - truth
             errors.append(err)
             print(
-                f"{name:<12} {c:5.0%}  {truth:10.1f}  {rec['diameter_mm']:8.1f}  {err:+6.1f}  "
-                f"{rec['method']}"
+                f"{name:<12} {c:5.0%}  {truth:10.1f}  {rec['diameter_mm']:8.1f}  "
+                f"{rec['diameter_std_mm']:5.1f}  {err:+6.1f}  {rec['method']}"
             )
     if errors:
         e = np.asarray(errors)

@@ -1,7 +1,7 @@
 """``pomona fit CLOUD``: measure the fruit (or, with ``--multi``, every fruit) in a point cloud.
 
 Reads a PLY/PCD/XYZ/CSV/TXT/NPY cloud, fits spheres (RANSAC, least squares, or the automatic
-measure that uses an ellipsoid where enough of the fruit is seen), prints a table, and with
+measure that uses a tapered spheroid where enough of the fruit is seen), prints a table, and with
 ``--out DIR`` writes ``fruits.json``, ``fruits.csv``, ``spheres.ply`` (a sphere mesh per fruit) and
 ``cloud_labeled.ply`` (the cloud coloured by fruit, grey for points of none).
 
@@ -227,7 +227,8 @@ def register(subparsers) -> None:
         "--method",
         choices=METHODS,
         default="auto",
-        help="auto: RANSAC sphere, then an ellipsoid's maximum cross-section where enough is seen; "
+        help="auto: RANSAC sphere, then a tapered spheroid's maximum cross-section where enough is "
+        "seen; "
         "ransac: the RANSAC sphere; lsq: least squares on all points (default auto)",
     )
     p.add_argument("--max-distance-mm", type=float, default=3.0, help="inlier threshold (3)")
