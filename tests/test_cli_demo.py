@@ -32,10 +32,11 @@ def test_demo_fit_quick(capsys):
     out = capsys.readouterr().out
     rows = [ln.split() for ln in out.splitlines() if re.match(r"^[AC]\s+\d+%", ln)]
     assert len(rows) == 4
-    for shape, seen, truth, est, err, _method in rows:
+    for shape, seen, truth, est, std, err, _method in rows:
         assert float(truth) == 75.0
         assert abs(float(est) - float(truth) - float(err)) < 0.11  # the error is est - truth
         assert abs(float(err)) < 2.5, (shape, seen, err)
+        assert 0 < float(std) < 3.0 and abs(float(err)) < 4 * float(std) + 0.2
     assert "found 3 of 3 fruits" in out
     comp = [ln.split() for ln in out.splitlines() if re.match(r"^\d\s+[A-D]\s+\d", ln)]
     assert len(comp) == 3
