@@ -428,63 +428,75 @@ class ColorSegmenter:
         if int(markers.max()) <= 1:
             return [mask]
         labels = _flood(markers, dist, mask)
-        labels = self._merge(labels, dist, markers, depth, np.zeros_like(mask))
+        labels = self._merge(labels, dist, depth)
         return [labels == k for k in np.unique(labels) if k > 0]
 
-    def _merge(self, labels, dist, markers, depth, edge) -> np.ndarray:
-        """Merge adjacent watershed regions without a neck between them (and no depth edge)."""
+    def _merge(self, labels, dist, depth) -> np.ndarray:
+        """Merge adjacent watershed regions without a neck between them (and no depth step)."""
         cfg = self.config
         ids = [k for k in np.unique(labels) if k > 0]
         if len(ids) <= 1:
             return labels
         peak = {k: float(dist[labels == k].max()) for k in ids}
-        # Border pixels between two labels: pairs of 4-neighbours with different positive labels.
-        border: dict[tuple[int, int], float] = {}
-        n_border: dict[tuple[int, int], int] = {}
-        n_edge: dict[tuple[int, int], int] = {}
-        for a, b, da, db, ea, eb in (
-            (labels[:, :-1], labels[:, 1:], dist[:, :-1], dist[:, 1:], edge[:, :-1], edge[:, 1:]),
-            (labels[:-1, :], labels[1:, :], dist[:-1, :], dist[1:, :], edge[:-1, :], edge[1:, :]),
-        ):
-            sel = (a > 0) & (b > 0) & (a != b)
-            if not sel.any():
-                continue
-            la, lb = a[sel], b[sel]
-            val = np.minimum(da[sel], db[sel])
-            ed = ea[sel] | eb[sel]
-            for x, y, v, e in zip(la, lb, val, ed, strict=True):
-                key = (int(min(x, y)), int(max(x, y)))
-                border[key] = max(border.get(key, 0.0), float(v))
-                n_border[key] = n_border.get(key, 0) + 1
-                n_edge[key] = n_edge.get(key, 0) + int(e)
-        parent = {k: k for k in ids}
-
-        def find(k: int) -> int:
-            while parent[k] != k:
-                parent[k] = parent[parent[k]]
-                k = parent[k]
-            return k
-
-        for (a, b), v in sorted(border.items(), key=lambda kv: -kv[1]):
-            if n_edge[(a, b)] > 0.5 * n_border[(a, b)]:
-                continue  # the border is mostly a depth edge
+        groups = _UnionFind(ids)
+        for (a, b), v in sorted(_borders(labels, dist).items(), key=lambda kv: -kv[1]):
             if depth is not None:
                 za = _median_depth(depth, labels == a)
                 zb = _median_depth(depth, labels == b)
                 if np.isfinite(za) and np.isfinite(zb) and abs(za - zb) > cfg.depth_jump_m:
                     continue
-            ra, rb = find(a), find(b)
+            ra, rb = groups.find(a), groups.find(b)
             # Compare with the groups' peaks, not the two pieces': a small piece on a bridge
             # between two fruits must not chain them into one.
             if ra != rb and v > cfg.merge_ratio * min(peak[ra], peak[rb]):
-                parent[rb] = ra
+                groups.join(ra, rb)
                 peak[ra] = max(peak[ra], peak[rb])
-        out = labels.copy()
-        for k in ids:
-            r = find(k)
-            if r != k:
-                out[labels == k] = r
-        return out
+        return groups.relabel(labels)
+
+
+class _UnionFind:
+    """Disjoint sets of region labels (path halving)."""
+
+    def __init__(self, ids) -> None:
+        self.parent = {int(k): int(k) for k in ids}
+
+    def find(self, k: int) -> int:
+        while self.parent[k] != k:
+            self.parent[k] = self.parent[self.parent[k]]
+            k = self.parent[k]
+        return k
+
+    def join(self, root: int, other: int) -> None:
+        """Attach the set of root ``other`` to the set of root ``root``."""
+        self.parent[other] = root
+
+    def relabel(self, labels: np.ndarray) -> np.ndarray:
+        """``labels`` (h, w) int with every region given its set's root label."""
+        lut = np.arange(int(labels.max()) + 1)
+        for k in self.parent:
+            lut[k] = self.find(k)
+        return lut[labels]
+
+
+def _borders(labels: np.ndarray, value: np.ndarray) -> dict[tuple[int, int], float]:
+    """For each pair of 4-adjacent positive labels ``(a, b)``, ``a < b``, of (h, w) ``labels``:
+    the largest ``min(value)`` over the neighbour pairs across their border (the pass between
+    the two regions of ``value``)."""
+    out: dict[tuple[int, int], float] = {}
+    for a, b, va, vb in (
+        (labels[:, :-1], labels[:, 1:], value[:, :-1], value[:, 1:]),
+        (labels[:-1, :], labels[1:, :], value[:-1, :], value[1:, :]),
+    ):
+        sel = (a > 0) & (b > 0) & (a != b)
+        if not sel.any():
+            continue
+        la, lb = a[sel], b[sel]
+        lo, hi = np.minimum(la, lb), np.maximum(la, lb)
+        val = np.minimum(va[sel], vb[sel])
+        for x, y, v in zip(lo.tolist(), hi.tolist(), val.tolist(), strict=True):
+            if v > out.get((x, y), -np.inf):
+                out[(x, y)] = v
+    return out
 
 
 def _median_depth(depth: np.ndarray, sel: np.ndarray) -> float:
