@@ -306,7 +306,7 @@ class ColorSegmenter:
         low = bright & (chroma >= lo)
         seeds = chroma >= hi
         if fruit_clusters.size:
-            assign = np.argmin(_sqdist(feats, centres.astype(np.float32)), axis=1).reshape(h, w)
+            assign = _nearest(feats, centres.astype(np.float32)).reshape(h, w)
             seeds |= np.isin(assign, fruit_clusters)
         seeds &= low
         if cfg.hysteresis_depth if with_depth else cfg.hysteresis:
@@ -504,6 +504,12 @@ def _median_depth(depth: np.ndarray, sel: np.ndarray) -> float:
     z = depth[sel]
     z = z[np.isfinite(z)]
     return float(np.median(z)) if z.size else math.nan
+
+
+def _nearest(x: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(P,) index of the nearest of centres (K, 3) for each of points (P, 3); ``|x|^2`` is the
+    same for every centre, so only ``|c|^2 - 2 x.c`` is compared."""
+    return np.argmin(np.sum(c * c, axis=1)[None, :] - 2.0 * (x @ c.T), axis=1)
 
 
 def _sqdist(x: np.ndarray, c: np.ndarray) -> np.ndarray:
