@@ -16,6 +16,7 @@ from scipy import ndimage
 from pomona.camera import CameraIntrinsics
 from pomona.errors import PomonaError
 from pomona.fit import fit_sphere_ransac
+from pomona.fit.sphere import distances
 
 if TYPE_CHECKING:
     from pomona.pipelines.rgbd import RGBDConfig
@@ -85,11 +86,12 @@ def grow_masks(
         if not cand.any():
             out.append((win, m, inst, pts))
             continue
-        x = (uu[cand] - intrinsics.cx) / intrinsics.fx * z[cand]
-        y = (vv[cand] - intrinsics.cy) / intrinsics.fy * z[cand]
-        q = np.stack([x, y, z[cand]], axis=1)
-        on = np.abs(np.linalg.norm(q - c, axis=1) - r) < cfg.grow_tolerance
-        on &= np.linalg.norm(q, axis=1) < np.linalg.norm(c)  # the camera-facing half
+        zc = z[cand]
+        x = (uu[cand] - intrinsics.cx) / intrinsics.fx * zc
+        y = (vv[cand] - intrinsics.cy) / intrinsics.fy * zc
+        q = np.stack([x, y, zc], axis=1)
+        on = np.abs(distances(q, c) - r) < cfg.grow_tolerance
+        on &= np.sqrt(x * x + y * y + zc * zc) < np.linalg.norm(c)  # the camera-facing half
         grown = np.zeros_like(cand)
         grown[cand] = on
         if not grown.any():

@@ -29,6 +29,7 @@ from pomona.camera import CameraIntrinsics
 from pomona.cluster import manifold_optics
 from pomona.errors import PomonaError
 from pomona.fit import detect_spheres
+from pomona.fit.sphere import distances
 from pomona.frustum import Frustum
 
 if TYPE_CHECKING:
@@ -37,6 +38,7 @@ if TYPE_CHECKING:
 # Least share of a merged cluster's points a sphere needs to be one of its fruits (four touching
 # fruits, one mostly hidden, give shares down to about a tenth).
 MIN_SPHERE_SHARE = 0.12
+_ORIGIN = np.zeros(3)
 
 __all__ = [
     "cluster_frustum",
@@ -69,7 +71,7 @@ def _fruit_clusters(points: np.ndarray, labels: np.ndarray, config: RGBDConfig) 
     groups = [g for g in groups if len(g) >= config.optics_min_samples]
     if not groups:
         return [np.arange(len(points))]
-    dist = [float(np.median(np.linalg.norm(points[g], axis=1))) for g in groups]
+    dist = [float(np.median(distances(points[g], _ORIGIN))) for g in groups]
     sizes = [len(g) for g in groups]
     big = max(sizes)
     cand = [i for i in range(len(groups)) if sizes[i] >= 0.15 * big]
@@ -218,7 +220,7 @@ def split_by_spheres(
     spheres = kept
     if len(spheres) < 2:
         return [group]
-    resid = np.stack([np.abs(np.linalg.norm(p - s.center, axis=1) - s.radius) for s in spheres])
+    resid = np.stack([np.abs(distances(p, s.center) - s.radius) for s in spheres])
     owner = np.argmin(resid, axis=0)
     near = resid.min(axis=0) < 3 * params.max_distance
     out = [group[(owner == k) & near] for k in range(len(spheres))]

@@ -22,6 +22,7 @@ import numpy as np
 
 from pomona.camera import CameraIntrinsics
 from pomona.errors import FitError, InputError
+from pomona.fit.sphere import _solve_small
 from pomona.frustum import rotation_to_z
 
 # A level camera (OpenCV frame: y down) sees hanging fruit with the stem up.
@@ -78,35 +79,61 @@ class SilhouetteFit:
         return float(min(1.0, self.mask_area_px / max(self.full_area_px, 1.0)))
 
 
+def _dist2(xy: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(M,) distances of (M, 2) points from the point ``c`` (2,): ``np.linalg.norm(xy - c,
+    axis=1)``, bit for bit, without its temporaries."""
+    dx = xy[:, 0] - c[0]
+    dy = xy[:, 1] - c[1]
+    return np.sqrt(dx * dx + dy * dy)
+
+
 def _least_squares(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """argmin |a x - b| for a tall (M, 3) ``a``: the normal equations (cheap), or an SVD where
     they are singular."""
     try:
-        return np.linalg.solve(a.T @ a, a.T @ b)
+        return _solve_small(a.T @ a, a.T @ b)
     except np.linalg.LinAlgError:
         return np.linalg.lstsq(a, b, rcond=None)[0]
+
+
+def _circle_jacobian(dx: np.ndarray, dy: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """(M, 3) Jacobian of the orthogonal distances ``|p - c| - r`` in (cx, cy, r), from the
+    offsets ``p - c`` (two (M,) arrays) and their (non-zero) norms ``dist`` (M,)."""
+    jac = np.empty((len(dist), 3))
+    jac[:, 0] = -dx / dist
+    jac[:, 1] = -dy / dist
+    jac[:, 2] = -1.0
+    return jac
 
 
 def _circle_lsq(xy: np.ndarray) -> tuple[np.ndarray, float, float, float]:
     """Algebraic (Kasa) circle fit refined by Gauss-Newton steps on orthogonal distances:
     centre (2,), radius, and the standard errors of the radius and (the larger of) the centre's
-    coordinates, from the fit's covariance (so that a short arc is as uncertain as it is)."""
-    a = np.column_stack([2 * xy, np.ones(len(xy))])
-    b = (xy**2).sum(1)
+    coordinates, from the fit's covariance (so that a short arc is as uncertain as it is).
+
+    Args:
+        xy: (M, 2) points (centre-view tangent units, say).
+    """
+    x, y = np.array(xy, dtype=float, order="F").T  # contiguous coordinate rows
+    a = np.empty((len(x), 3))
+    a[:, 0] = 2 * x
+    a[:, 1] = 2 * y
+    a[:, 2] = 1.0
+    b = x * x + y * y
     sol = _least_squares(a, b)
     c = sol[:2]
     r = math.sqrt(max(sol[2] + c @ c, 0.0))
     for _ in range(3):
-        d = xy - c
-        dist = np.linalg.norm(d, axis=1)
+        dx, dy = x - c[0], y - c[1]
+        dist = np.sqrt(dx * dx + dy * dy)
         dist[dist == 0] = 1e-12
-        jac = np.column_stack([-d / dist[:, None], -np.ones(len(xy))])
+        jac = _circle_jacobian(dx, dy, dist)
         res = dist - r
         step = _least_squares(jac, -res)
         c, r = c + step[:2], r + step[2]
     r_std = c_std = math.inf
-    if len(xy) > 3:
-        s2 = float(res @ res) / (len(xy) - 3)
+    if len(x) > 3:
+        s2 = float(res @ res) / (len(x) - 3)
         with contextlib.suppress(np.linalg.LinAlgError):
             cov = s2 * np.linalg.inv(jac.T @ jac)
             r_std = math.sqrt(max(cov[2, 2], 0.0))
@@ -146,7 +173,9 @@ def _limb_points(xy: np.ndarray, f_px: float, r_max: float, tol_px: float = 1.0)
     if not ok.any():
         return np.ones(m, dtype=bool)
     ctr, rad = ctr[ok], rad[ok]
-    res = (np.linalg.norm(xy[None, :, :] - ctr[:, None, :], axis=2) - rad[:, None]) * f_px
+    dx = xy[None, :, 0] - ctr[:, 0:1]  # (K, M)
+    dy = xy[None, :, 1] - ctr[:, 1:2]
+    res = (np.sqrt(dx * dx + dy * dy) - rad[:, None]) * f_px
     score = (np.abs(res) < tol_px).sum(1) - 2 * (res > 2 * tol_px).sum(1)
     best = int(np.argmax(score))
     return res[best] > -2 * tol_px
@@ -173,9 +202,12 @@ def _robust_lm(fun, jac, x0: np.ndarray, *, n_data: int, f_scale: float, max_ite
         jw = jm * w[:, None]
         a = jw.T @ jm
         g = jw.T @ r
+        damp = a.diagonal() + 1e-12
         while True:
+            ad = a.copy()
+            ad.flat[:: len(ad) + 1] += lam * damp
             try:
-                step = np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-12), -g)
+                step = _solve_small(ad, -g)
             except np.linalg.LinAlgError:
                 return None
             xn = x + step
@@ -233,8 +265,16 @@ def _fit_fruit_ellipse(
     scale = f_px / _EDGE_NOISE_PX
 
     pts = xy if start is None else xy[start]
+    # fun(x) and then jac(x) at the same x (as _robust_lm calls them) share the outline
+    # geometry: the last evaluation's intermediates are kept, keyed by the x and points objects.
+    cache: dict = {}
 
-    def fun(x):
+    def geometry(x):
+        """(a, b, cos, sin, across, along, s, t) at ``x`` over the current ``pts``: the axes, the
+        stem angle's cosine and sine, each point's offsets across / along the stem, its
+        ellipse-norm ``s`` and the norm of its gradient times ``s`` (``t``), unclamped."""
+        if cache.get("x") is x and cache.get("pts") is pts:
+            return cache["geometry"]
         cx, cy, la, lk, th = x
         a, b = math.exp(la), math.exp(la + lk)
         ct, st = math.cos(th), math.sin(th)
@@ -242,7 +282,15 @@ def _fit_fruit_ellipse(
         along = dx * ct + dy * st  # along the stem
         across = -dx * st + dy * ct
         s = np.sqrt((across / a) ** 2 + (along / b) ** 2)
-        grad = np.sqrt((across / a**2) ** 2 + (along / b**2) ** 2) / np.maximum(s, 1e-12)
+        t = np.sqrt((across / a**2) ** 2 + (along / b**2) ** 2)
+        out = (a, b, ct, st, across, along, s, t)
+        cache.update(x=x, pts=pts, geometry=out)
+        return out
+
+    def fun(x):
+        _cx, _cy, _la, lk, th = x
+        *_, s, t = geometry(x)
+        grad = t / np.maximum(s, 1e-12)
         res = (s - 1.0) / np.maximum(grad, 1e-12) * scale
         pri = [(lk - mu) / sig]
         if stem_up is not None:
@@ -252,33 +300,31 @@ def _fit_fruit_ellipse(
     def jac(x):
         # d res / d (cx, cy, log a, log(b/a), theta) of res = scale (s^2 - s) / T, with
         # s^2 = A^2/a^2 + B^2/b^2 and T^2 = A^2/a^4 + B^2/b^4 (A across, B along the stem).
-        cx, cy, la, lk, th = x
-        a, b = math.exp(la), math.exp(la + lk)
-        ct, st = math.cos(th), math.sin(th)
-        dx, dy = pts[:, 0] - cx, pts[:, 1] - cy
-        bb = dx * ct + dy * st
-        aa = -dx * st + dy * ct
-        s = np.maximum(np.sqrt((aa / a) ** 2 + (bb / b) ** 2), 1e-12)
-        t = np.maximum(np.sqrt((aa / a**2) ** 2 + (bb / b**2) ** 2), 1e-12)
+        a, b, ct, st, aa, bb, s, t = geometry(x)
+        s = np.maximum(s, 1e-12)
+        t = np.maximum(t, 1e-12)
         f = s * s - s
         g = 2 * s - 1
+        tt = t * t
 
         def d(ds, dt):
-            return scale * (g * ds * t - f * dt) / (t * t)
+            return scale * (g * ds * t - f * dt) / tt
 
+        aa2, bb2 = aa**2, bb**2
         r_aa = d(aa / (a * a * s), aa / (a**4 * t))
         r_bb = d(bb / (b * b * s), bb / (b**4 * t))
-        r_a = d(-(aa**2) / (a**3 * s), -2 * aa**2 / (a**5 * t))
-        r_b = d(-(bb**2) / (b**3 * s), -2 * bb**2 / (b**5 * t))
-        out = np.zeros((len(pts) + (2 if stem_up is not None else 1), 5))
-        out[: len(pts), 0] = r_aa * st - r_bb * ct
-        out[: len(pts), 1] = -r_aa * ct - r_bb * st
-        out[: len(pts), 2] = r_a * a + r_b * b
-        out[: len(pts), 3] = r_b * b
-        out[: len(pts), 4] = -r_aa * bb + r_bb * aa
-        out[len(pts), 3] = 1.0 / sig
+        r_a = d(-aa2 / (a**3 * s), -2 * aa2 / (a**5 * t))
+        r_b = d(-bb2 / (b**3 * s), -2 * bb2 / (b**5 * t))
+        n = len(aa)
+        out = np.zeros((n + (2 if stem_up is not None else 1), 5))
+        out[:n, 0] = r_aa * st - r_bb * ct
+        out[:n, 1] = -r_aa * ct - r_bb * st
+        out[:n, 2] = r_a * a + r_b * b
+        out[:n, 3] = r_b * b
+        out[:n, 4] = -r_aa * bb + r_bb * aa
+        out[n, 3] = 1.0 / sig
         if stem_up is not None:
-            out[len(pts) + 1, 4] = 1.0 / tilt_sigma
+            out[n + 1, 4] = 1.0 / tilt_sigma
         return out
 
     x = np.array([c0[0], c0[1], math.log(r0), mu, theta0])
@@ -405,6 +451,20 @@ def free_edges(
     Returns:
         contour (M, 2) int pixel (u, v), free (M,) bool.
     """
+    cnt, free, _normal = _free_edges(mask, depth_m, f_px=f_px, occupied=occupied, probe_px=probe_px)
+    return cnt, free
+
+
+def _free_edges(
+    mask: np.ndarray,
+    depth_m: np.ndarray | None,
+    *,
+    f_px: float,
+    occupied: np.ndarray | None,
+    probe_px: tuple[int, ...],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`free_edges` and the contour's (M, 2) unit outward normals, which it needs anyway
+    (the fit snaps along them)."""
     mask = np.asarray(mask, dtype=bool)
     h, w = mask.shape
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
@@ -417,14 +477,14 @@ def free_edges(
     at_border = (cnt[:, 0] <= 0) | (cnt[:, 0] >= w - 1) | (cnt[:, 1] <= 0) | (cnt[:, 1] >= h - 1)
     free &= ~at_border
     if depth_m is None:
-        return cnt, free
+        return cnt, free, normal
     depth = np.asarray(depth_m, dtype=float)
     inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2).astype(bool)
     core = inner if inner.sum() >= 5 else mask
     zf = depth[core]
     zf = zf[np.isfinite(zf) & (zf > 0)]
     if len(zf) == 0:
-        return cnt, free
+        return cnt, free, normal
     z_front = float(np.median(zf))
     radius_m = math.sqrt(mask.sum() / math.pi) * z_front / f_px
     limb = z_front + 0.5 * radius_m
@@ -439,7 +499,7 @@ def free_edges(
             # Another fruit just outside and no depth to tell: occluded if it is not behind.
             other = ok & np.asarray(occupied, bool)[qv, qu] & ~mask[qv, qu]
             free &= ~(other & ~(np.isfinite(zq) & (zq > 0)))
-    return cnt, free
+    return cnt, free, normal
 
 
 def fit_silhouette(
@@ -490,7 +550,7 @@ def fit_silhouette(
     if color is not None and np.shape(color)[:2] != mask.shape:
         raise InputError(f"silhouette: colour {np.shape(color)} and mask {mask.shape} differ")
     f_px = 0.5 * (intrinsics.fx + intrinsics.fy)
-    cnt, free = free_edges(mask, depth_m, f_px=f_px, occupied=occupied)
+    cnt, free, normal = _free_edges(mask, depth_m, f_px=f_px, occupied=occupied, probe_px=(2, 3, 4))
     n_free = int(free.sum())
     frac = n_free / max(len(cnt), 1)
     if n_free < min_free_px or frac < min_free_fraction:
@@ -503,7 +563,7 @@ def fit_silhouette(
     if color is not None:
         # Put each free edge point on the colour edge (offsets include the half pixel from a
         # pixel centre to the outline, so no global bias is added).
-        nrm = _outward_normals(cnt, mask)[free]
+        nrm = normal[free]
         pts = pts + snap_to_edges(pts, nrm, color)[:, None] * nrm
         bias = 0.0
     rays = np.column_stack(
@@ -513,7 +573,7 @@ def fit_silhouette(
             np.ones(len(pts)),
         ]
     )
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    rays /= np.sqrt(rays[:, 0] ** 2 + rays[:, 1] ** 2 + rays[:, 2] ** 2)[:, None]
     v, u = np.nonzero(mask)
     axis = np.array(
         [
@@ -542,7 +602,7 @@ def fit_silhouette(
             # Edges taken for free that are not (a leaf lying on the fruit behind its front, mask
             # slop) lie inside the limb, never outside it: drop the points well inside the
             # circle and refit.
-            res_px = (np.linalg.norm(xy - c, axis=1) - r) * f_px
+            res_px = (_dist2(xy, c) - r) * f_px
             sig = 1.4826 * float(np.median(np.abs(res_px[use])))
             keep = res_px > -max(inner_trim_px, 2.5 * sig)
             if keep.sum() < min_free_px or np.array_equal(keep, use):
@@ -551,7 +611,7 @@ def fit_silhouette(
     xy_free = xy
     xy = xy[use]
     n_free = int(use.sum())
-    resid = np.linalg.norm(xy - c, axis=1) - r
+    resid = _dist2(xy, c) - r
     # Remove the half-pixel inward bias of contour pixels (in tangent units: pixels / f).
     tan_r = r + bias
     tan_axes = np.array([tan_r, tan_r])

@@ -27,6 +27,7 @@ from pomona._rng import as_rng
 from pomona.camera import CameraIntrinsics
 from pomona.errors import PomonaError
 from pomona.fit import RansacParams, SphereFit, fit_sphere_ransac
+from pomona.fit.sphere import distances
 from pomona.silhouette import SilhouetteFit, fit_silhouette
 
 log = logging.getLogger(__name__)
@@ -162,8 +163,9 @@ def _distance_from_depth(
     rays = np.column_stack(
         [(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones(len(u))]
     )
-    dist = z * np.linalg.norm(rays, axis=1)  # along each ray
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    norms = np.linalg.norm(rays, axis=1)
+    dist = z * norms  # along each ray
+    rays /= norms[:, None]
     cos_t = np.clip(rays @ sil.axis, -1.0, 1.0)
     sin_t = np.sqrt(1.0 - cos_t**2)
     t_a = float(sil.tan_axes[0]) if tan_alpha is None else float(tan_alpha)
@@ -196,7 +198,7 @@ def _depth_gap(points: np.ndarray, center: np.ndarray, radius: float) -> float:
 
 def _surface_misfit(points: np.ndarray, center: np.ndarray, radius: float) -> float:
     """Median absolute distance (m) of (N, 3) points from a sphere's surface."""
-    d = np.abs(np.linalg.norm(points - center, axis=1) - radius)
+    d = np.abs(distances(points, center) - radius)
     return float(np.median(d)) if len(d) else math.inf
 
 

@@ -26,7 +26,14 @@ import numpy as np
 
 from pomona._rng import RngLike, as_rng
 from pomona.errors import FitError, InputError
-from pomona.fit.sphere import SphereFit, _check_not_flat, _geometric, _std_from_cov, as_points
+from pomona.fit.sphere import (
+    SphereFit,
+    _check_not_flat,
+    _geometric,
+    _std_from_cov,
+    as_points,
+    distances,
+)
 
 log = logging.getLogger(__name__)
 
@@ -191,14 +198,14 @@ def _local_optimise(
 ) -> tuple[np.ndarray, float, float]:
     """LO step: re-fit on inliers at thresholds 3t, 2t, t, t; keep each re-fit that lowers cost."""
     for mult in (3.0, 2.0, 1.0, 1.0):
-        res = np.abs(np.linalg.norm(s - center, axis=1) - radius)
+        res = np.abs(distances(s, center) - radius)
         inl = res < mult * t
         if np.count_nonzero(inl) < 5:
             break
         c_new, r_new, _, _ = _geometric(s[inl], center, radius, max_iter=8, tol=1e-10)
         if bounds is not None and not bounds[0] <= r_new <= bounds[1]:
             continue
-        new_res = np.abs(np.linalg.norm(s - c_new, axis=1) - r_new)
+        new_res = np.abs(distances(s, c_new) - r_new)
         new_cost = float(_msac_cost(new_res, t))
         if new_cost < cost:
             center, radius, cost = c_new, r_new, new_cost
@@ -270,7 +277,7 @@ def fit_sphere_ransac(
         if params.local_optimisation:
             c, r, cost = _local_optimise(s, c, r, cost, t, bounds)
         best_c, best_r, best_cost = c, r, cost
-        res = np.abs(np.linalg.norm(s - c, axis=1) - r)
+        res = np.abs(distances(s, c) - r)
         w = counts[res < t].sum() / n  # inlier probability under the sampling distribution
         needed = _needed_iterations(float(w), params.confidence, params.max_iterations)
 
@@ -317,7 +324,7 @@ def _final_refine(
     Returns center, radius, inliers (N,) bool, inlier residuals and the (4, 4) covariance.
     """
     c, r = np.asarray(center, float), float(radius)
-    inl = np.abs(np.linalg.norm(p - c, axis=1) - r) < t
+    inl = np.abs(distances(p, c) - r) < t
     cov = np.full((4, 4), np.inf)
     res_in = np.zeros(0)
     for _ in range(rounds):
@@ -327,9 +334,9 @@ def _final_refine(
         if bounds is not None and not bounds[0] <= r_new <= bounds[1]:
             break
         c, r, res_in, cov = c_new, r_new, res_new, cov_new
-        new_inl = np.abs(np.linalg.norm(p - c, axis=1) - r) < t
+        new_inl = np.abs(distances(p, c) - r) < t
         if np.array_equal(new_inl, inl):
             break
         inl = new_inl
-    res_in = np.linalg.norm(p[inl] - c, axis=1) - r
+    res_in = distances(p[inl], c) - r
     return c, r, inl, res_in, cov

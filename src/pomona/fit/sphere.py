@@ -11,9 +11,11 @@ All lengths are metres; points are ``(N, 3)`` float arrays in any frame.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg.lapack import dgesv as _dgesv
 
 from pomona.errors import FitError, InputError
 
@@ -107,9 +109,20 @@ def _check_not_flat(p: np.ndarray, what: str) -> None:
         )
 
 
+def distances(points: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """(N,) Euclidean distances of (N, 3) points from one point ``center`` (3,), metres.
+
+    The same numbers as ``np.linalg.norm(points - center, axis=1)``, bit for bit (the squares
+    are summed in the same order), at a fraction of its cost: no (N, 3) temporary."""
+    dx = points[:, 0] - center[0]
+    dy = points[:, 1] - center[1]
+    dz = points[:, 2] - center[2]
+    return np.sqrt(dx * dx + dy * dy + dz * dz)
+
+
 def sphere_residuals(points: np.ndarray, center: np.ndarray, radius: float) -> np.ndarray:
     """Signed orthogonal distances ``|p - c| - R`` of (N, 3) points, (N,) metres."""
-    return np.linalg.norm(points - center, axis=1) - radius
+    return distances(points, center) - radius
 
 
 def _kasa(p: np.ndarray, w: np.ndarray | None) -> tuple[np.ndarray, float]:
@@ -133,6 +146,17 @@ def _kasa(p: np.ndarray, w: np.ndarray | None) -> tuple[np.ndarray, float]:
     return mu + c * scale, float(np.sqrt(r2)) * scale
 
 
+def _sphere_jacobian(out: np.ndarray, dx, dy, dz, n: np.ndarray) -> np.ndarray:
+    """Fill ``out`` (N, 4) with the Jacobian of the orthogonal distances ``|p - c| - R`` in
+    (cx, cy, cz, R), from the offsets ``p - c`` (three (N,) arrays) and their norms ``n`` (N,);
+    ``out[:, 3]`` must hold -1 already. Returns ``out``."""
+    neg_n = -np.where(n > 0, n, 1.0)  # d / -n is -(d / n), bit for bit
+    np.divide(dx, neg_n, out=out[:, 0])
+    np.divide(dy, neg_n, out=out[:, 1])
+    np.divide(dz, neg_n, out=out[:, 2])
+    return out
+
+
 def _geometric(
     p: np.ndarray,
     center: np.ndarray,
@@ -144,33 +168,42 @@ def _geometric(
 ) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
     """Levenberg-Marquardt on orthogonal distances from a starting sphere.
 
+    The points are held as three coordinate rows and the 4x4 normal equations are solved by
+    LAPACK directly: the loop's cost is a few vector operations per step.
+
     Returns:
         center (3,), radius, residuals (N,) and the 4x4 covariance of (cx, cy, cz, R) in m^2.
     """
+    px, py, pz = np.array(p, dtype=np.float64, order="F").T  # contiguous coordinate rows
     c = np.asarray(center, dtype=np.float64).copy()
     r = float(radius)
-    ww = np.ones(len(p)) if w is None else w
+    ww = None if w is None else np.asarray(w, dtype=np.float64)
     lam = 1e-3
 
-    def eval_at(cc: np.ndarray, rr: float) -> tuple[np.ndarray, np.ndarray, float]:
-        d = p - cc
-        n = np.linalg.norm(d, axis=1)
+    def eval_at(cc: np.ndarray, rr: float):
+        dx, dy, dz = px - cc[0], py - cc[1], pz - cc[2]
+        n = np.sqrt(dx * dx + dy * dy + dz * dz)
         res = n - rr
-        return d, n, float((ww * res**2).sum())
+        sq = res * res
+        return (dx, dy, dz), n, float((sq if ww is None else ww * sq).sum())
 
+    jac = np.empty((len(px), 4))
+    jac[:, 3] = -1.0
     d, n, cost = eval_at(c, r)
     for _ in range(max_iter):
-        n_safe = np.where(n > 0, n, 1.0)
-        jac = np.empty((len(p), 4))
-        jac[:, :3] = -d / n_safe[:, None]
-        jac[:, 3] = -1.0
+        _sphere_jacobian(jac, *d, n)
         res = n - r
-        jtw = jac.T * ww
+        # A scaled copy, never jac.T @ jac itself: NumPy would take BLAS's syrk for that, whose
+        # sums differ in the last bits from the gemm this has always used.
+        jtw = jac.T * (1.0 if ww is None else ww)
         h = jtw @ jac
         g = jtw @ res
+        hd = h.diagonal() + 1e-30
         improved = False
         for _ in range(10):
-            step = np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-30), -g)
+            a = h.copy()
+            a.flat[::5] += lam * hd
+            step = _solve_small(a, -g)
             c_new, r_new = c + step[:3], r + step[3]
             d_new, n_new, cost_new = eval_at(c_new, r_new)
             if cost_new <= cost:
@@ -182,16 +215,13 @@ def _geometric(
             break
         rel = abs(cost - cost_new) / max(cost, 1e-300)
         c, r, d, n, cost = c_new, r_new, d_new, n_new, cost_new
-        if rel < tol or np.linalg.norm(step) < 1e-12 * max(r, 1e-12):
+        if rel < tol or math.sqrt(float(step @ step)) < 1e-12 * max(r, 1e-12):
             break
     res = n - r
-    n_safe = np.where(n > 0, n, 1.0)
-    jac = np.empty((len(p), 4))
-    jac[:, :3] = -d / n_safe[:, None]
-    jac[:, 3] = -1.0
-    h = (jac.T * ww) @ jac
-    dof = max(len(p) - 4, 1)
-    s2 = float((ww * res**2).sum() / dof)  # invariant to a common scale of the weights
+    _sphere_jacobian(jac, *d, n)
+    h = (jac.T * (1.0 if ww is None else ww)) @ jac
+    dof = max(len(px) - 4, 1)
+    s2 = float((res * res if ww is None else ww * res**2).sum() / dof)
     try:
         cov = np.linalg.inv(h) * s2
     except np.linalg.LinAlgError:
@@ -199,6 +229,16 @@ def _geometric(
     if r < 0:  # the orthogonal-distance problem is symmetric in the sign of R
         r = -r
     return c, r, res, cov
+
+
+def _solve_small(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with a x = b for a small square (K, K) ``a`` and (K,) ``b``: LAPACK's gesv, as
+    ``np.linalg.solve`` calls it (the same numbers), without NumPy's wrapper overhead. Raises
+    ``np.linalg.LinAlgError`` where ``a`` is singular, as ``np.linalg.solve`` does."""
+    _lu, _piv, x, info = _dgesv(a, b)
+    if info != 0:
+        raise np.linalg.LinAlgError("singular matrix")
+    return x
 
 
 def refine_sphere(

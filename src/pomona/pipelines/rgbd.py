@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -149,7 +150,8 @@ def _dedupe(fruits: list[FruitDetection], fraction: float) -> list[FruitDetectio
     for f in sorted(fruits, key=lambda f: -f.score):
         dup = None
         for i, k in enumerate(kept):
-            gap = np.linalg.norm(f.estimate.center - k.estimate.center)
+            d = f.estimate.center - k.estimate.center
+            gap = math.sqrt(float(d @ d))  # np.linalg.norm(d), without its overhead
             if gap < fraction * (f.estimate.radius + k.estimate.radius):
                 dup = i
                 break
