@@ -69,3 +69,22 @@ def test_a_mask_that_misses_half_the_fruit_is_grown():
     assert abs(f.estimate.diameter - 0.08) < 0.003
     (g,) = _run(ids, depth, half, grow_masks=False).fruits
     assert (g.mask & full).sum() / (g.mask | full).sum() < 0.6
+
+
+def test_sphere_split_of_few_or_no_points_is_the_group_itself():
+    """split_by_spheres leaves a group too small to hold two fruits alone (an empty one
+    included, which once crashed it) and splits two touching spheres' points in two."""
+    from pomona.separate import split_by_spheres
+
+    cfg = RGBDConfig()
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(100, 3)) * 0.01 + [0.0, 0.0, 1.0]
+    for g in (np.arange(0), np.arange(30)):
+        out = split_by_spheres(pts, g, cfg, rng)
+        assert len(out) == 1 and np.array_equal(out[0], g)
+    a, b = ((-0.04, 0.0, 1.0), 0.04), ((0.04, 0.0, 1.0), 0.04)
+    ids, depth = render_spheres([a, b])
+    cloud = CAM.backproject(depth, ids > 0)
+    parts = split_by_spheres(cloud, np.arange(len(cloud)), cfg, rng)
+    assert len(parts) == 2
+    assert sorted(round(float(np.median(cloud[p, 0])), 2) for p in parts) == [-0.04, 0.04]

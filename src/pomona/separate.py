@@ -198,9 +198,11 @@ def split_by_spheres(
     composition), each point to the sphere it lies on; a part still wider than a fruit is split
     again (``depth`` more times). Returns index arrays into the frustum (``[group]`` when the
     cluster is one fruit)."""
+    if len(group) < 60:
+        return [group]
     p = points_cam[group]
     lateral = p[:, :2].max(axis=0) - p[:, :2].min(axis=0)
-    if len(group) < 60 or float(lateral.max()) <= cfg.split_min_extent:
+    if float(lateral.max()) <= cfg.split_min_extent:
         return [group]
     if len(p) > cfg.sizing.max_fit_points * 2:
         sub = rng.choice(len(p), cfg.sizing.max_fit_points * 2, replace=False)

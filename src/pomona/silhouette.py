@@ -338,8 +338,8 @@ def _fit_fruit_ellipse(
         old = pts
         pts = xy
         res = fun(x)[: len(pts)] * _EDGE_NOISE_PX  # pixels, < 0 inside
-        sig = 1.4826 * float(np.median(np.abs(res)))
-        keep = res > -max(inner_trim_px, 2.5 * sig)
+        spread = 1.4826 * float(np.median(np.abs(res)))
+        keep = res > -max(inner_trim_px, 2.5 * spread)
         if keep.sum() < 12:
             pts = old
             break
