@@ -84,6 +84,7 @@ def run_rgbd(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
+    from pomona.cli import opencv_single_thread
     from pomona.cli.evaluate import evaluate_run, print_table
     from pomona.errors import InputError
     from pomona.io.rgbd import read_rgbd_sequence
@@ -92,6 +93,7 @@ def run_rgbd(args: argparse.Namespace) -> int:
 
     if not 1 <= args.frames <= 100:
         raise InputError(f"--frames must be in [1, 100], got {args.frames}")
+    opencv_single_thread()
     out = Path(args.out)
     data = out / "synthetic"
     t0 = time.perf_counter()

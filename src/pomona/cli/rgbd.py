@@ -124,9 +124,11 @@ def frames_from_args(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    from pomona.cli import opencv_single_thread
     from pomona.errors import InputError
     from pomona.pipelines.sequence import run_sequence
 
+    opencv_single_thread()
     config = build_config(args)
     frames, label = frames_from_args(args)
     bar = None
