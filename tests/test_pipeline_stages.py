@@ -4,9 +4,12 @@ masks that stop short grown, each fruit sized to a millimetre."""
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
 
+from pomona.frustum import frustum_points
 from pomona.pipelines.rgbd import RGBDConfig, process_frame
 from pomona.segment2d import Instance
+from pomona.separate import split_by_spheres, trim_foreign
 from spheres import CAM, render_spheres
 
 
@@ -74,8 +77,6 @@ def test_a_mask_that_misses_half_the_fruit_is_grown():
 def test_sphere_split_of_few_or_no_points_is_the_group_itself():
     """split_by_spheres leaves a group too small to hold two fruits alone (an empty one
     included, which once crashed it) and splits two touching spheres' points in two."""
-    from pomona.separate import split_by_spheres
-
     cfg = RGBDConfig()
     rng = np.random.default_rng(0)
     pts = rng.normal(size=(100, 3)) * 0.01 + [0.0, 0.0, 1.0]
@@ -88,3 +89,24 @@ def test_sphere_split_of_few_or_no_points_is_the_group_itself():
     parts = split_by_spheres(cloud, np.arange(len(cloud)), cfg, rng)
     assert len(parts) == 2
     assert sorted(round(float(np.median(cloud[p, 0])), 2) for p in parts) == [-0.04, 0.04]
+
+
+def test_a_mask_that_runs_onto_a_fruit_behind_is_trimmed():
+    """The colour mask of a fruit takes in part of another fruit 25 cm behind it (a red blob
+    joined to it in the image): those pixels' depth is not the fruit's, so they leave its mask
+    and its outline, which would otherwise read it far too large."""
+    front, back = ((0.0, 0.0, 1.0), 0.04), ((0.07, 0.0, 1.25), 0.04)
+    ids, depth = render_spheres([front, back])
+    spill = (ids == 2) & (np.arange(512)[None, :] < 300)
+    mask = (ids == 1) | spill
+    assert spill.sum() > 0.3 * (ids == 1).sum()
+    (f,) = [g for g in _run(ids, depth, mask).fruits if g.estimate.center[2] < 1.1]
+    assert not (f.mask & spill).any()
+    assert abs(f.estimate.diameter - 0.08) < 0.003
+    fr = frustum_points(depth, CAM, mask)
+    own = np.flatnonzero(fr.points_cam[:, 2] < 1.1)
+    assert np.array_equal(trim_foreign(mask, fr, [own]), ids == 1)
+    # A thin ring of foreign depth at the mask's edge (the limb's mixed pixels) stays.
+    ring = (ids == 1) & ~ndimage.binary_erosion(ids == 1, iterations=2)
+    keep = np.flatnonzero(~ring[fr.pixels[:, 1], fr.pixels[:, 0]] & (fr.points_cam[:, 2] < 1.1))
+    assert np.array_equal(trim_foreign(mask & (ids == 1), fr, [keep]), ids == 1)

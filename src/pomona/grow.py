@@ -23,6 +23,11 @@ if TYPE_CHECKING:
 
 __all__ = ["grow_masks"]
 
+# The growth tolerance is at least this many robust sigmas of the fruit's points about its
+# sphere, and at most _MAX_TOLERANCE metres.
+_NOISE_FACTOR = 2.5
+_MAX_TOLERANCE = 0.015
+
 
 def grow_masks(
     candidates: list[tuple],
@@ -34,8 +39,9 @@ def grow_masks(
     """Give each fruit the pixels its colour missed but its depth shows.
 
     Those are the pixels inside the projected outline of a sphere fitted to the fruit's points,
-    whose depth lies on that sphere's camera-facing half (within ``cfg.grow_tolerance``), that no
-    other fruit holds, and that connect to its mask.
+    whose depth lies on that sphere's camera-facing half (within ``cfg.grow_tolerance``, or 2.5
+    robust sigmas of the fruit's points about the sphere where the depth is noisier, at most
+    15 mm), that no other fruit holds, and that connect to its mask.
 
     Args:
         candidates: ``(window, mask, instance, points)`` per fruit: ``window`` (y0, y1, x0, x1)
@@ -69,6 +75,11 @@ def grow_masks(
         if c[2] <= r:
             out.append((win, m, inst, pts))
             continue
+        # The depth's own noise on this fruit (stereo depth is several times noisier than
+        # time of flight) widens the tolerance, up to a limit.
+        res = distances(sub, c) - r
+        spread = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+        tol = min(max(cfg.grow_tolerance, _NOISE_FACTOR * spread), _MAX_TOLERANCE)
         uc, vc = intrinsics.project(c[None])[0]
         rad = 1.1 * intrinsics.fx * r / math.sqrt(c @ c - r * r) + 1.0
         nwin = (
@@ -90,7 +101,7 @@ def grow_masks(
         x = (uu[cand] - intrinsics.cx) / intrinsics.fx * zc
         y = (vv[cand] - intrinsics.cy) / intrinsics.fy * zc
         q = np.stack([x, y, zc], axis=1)
-        on = np.abs(distances(q, c) - r) < cfg.grow_tolerance
+        on = np.abs(distances(q, c) - r) < tol
         on &= np.sqrt(x * x + y * y + zc * zc) < np.linalg.norm(c)  # the camera-facing half
         grown = np.zeros_like(cand)
         grown[cand] = on

@@ -48,6 +48,7 @@ __all__ = [
     "should_cluster",
     "split_by_spheres",
     "split_mask",
+    "trim_foreign",
 ]
 
 
@@ -58,6 +59,48 @@ def split_mask(mask: np.ndarray, pixels: np.ndarray, labels: np.ndarray) -> list
     _, (iy, ix) = ndimage.distance_transform_edt(seeds == 0, return_indices=True)
     owner = seeds[iy, ix]
     return [mask & (owner == k + 1) for k in np.unique(labels)]
+
+
+def trim_foreign(
+    mask: np.ndarray,
+    frustum: Frustum,
+    groups: list[np.ndarray],
+    *,
+    edge_px: int = 3,
+    min_share: float = 0.04,
+) -> np.ndarray:
+    """``mask`` less the regions whose depth shows something other than its fruits.
+
+    A colour mask that runs onto a neighbouring fruit, a red leaf or the background keeps those
+    pixels, and an outline fitted to it reads the fruit large. Their points belong to none of
+    the fruit ``groups`` (index arrays into ``frustum``). A connected region of such pixels is
+    dropped when it is sizeable (at least ``min_share`` of the mask, 12 pixels) and reaches more
+    than ``edge_px`` pixels inside the mask: a thin ring at the mask's edge is the fruit's own
+    limb, where depth sensors mix fruit and background, and stays. Nothing is dropped if that
+    would leave under half of the mask.
+    """
+    own = np.zeros(len(frustum.points_cam), bool)
+    for g in groups:
+        own[g] = True
+    if own.all():
+        return mask
+    foreign = np.zeros(mask.shape, bool)
+    px = frustum.pixels[~own]
+    foreign[px[:, 1], px[:, 0]] = True
+    foreign &= mask
+    lab, n = ndimage.label(foreign, structure=np.ones((3, 3), bool))
+    if n == 0:
+        return mask
+    inner = ndimage.binary_erosion(mask, iterations=edge_px)
+    idx = np.arange(1, n + 1)
+    sizes = ndimage.sum_labels(foreign, lab, idx)
+    reach = ndimage.maximum(inner, lab, idx)
+    area = int(mask.sum())
+    drop = idx[(sizes >= max(12, min_share * area)) & (reach > 0)]
+    if drop.size == 0:
+        return mask
+    out = mask & ~np.isin(lab, drop)
+    return out if out.sum() >= 0.5 * area else mask
 
 
 def _fruit_clusters(points: np.ndarray, labels: np.ndarray, config: RGBDConfig) -> list[np.ndarray]:
@@ -260,6 +303,7 @@ def separate_fruits(
         groups = [
             part for g in groups for part in split_by_spheres(frustum.points_cam, g, cfg, rng)
         ]
+    mask = trim_foreign(mask, frustum, groups)
     if len(groups) == 1:
         return [(mask, groups[0])]
     lab = np.full(len(frustum.points_cam), -1)
