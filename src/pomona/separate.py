@@ -12,6 +12,8 @@ group of points per fruit:
   depth;
 * :func:`split_by_spheres` splits a cluster wider than a fruit by the spheres sequential RANSAC
   finds in it (touching fruits whose surfaces meet without a gap);
+* :func:`trim_foreign` takes out of the mask the regions whose depth belongs to none of the
+  groups (a neighbour behind, background the colour mask ran onto);
 * :func:`split_mask` shares the instance mask among the groups;
 * :func:`separate_fruits` does all of it for one instance.
 
