@@ -131,3 +131,18 @@ def test_flattened_fruit_sized_across_its_stem():
     # A sphere's radius is the mean of width and height: several millimetres short.
     sph = est.sphere
     assert sph is None or 2 * sph.radius < 0.080 - 0.004
+
+
+def test_mask_onto_a_fruit_behind_is_not_read_as_the_outline():
+    """A mask that runs onto a second fruit 20 cm behind: the sphere on the fruit's own points
+    says those pixels are not the fruit, so the outline is fitted without them (without the
+    trim the outline reads it 13 mm too large in radius and is overruled by the sphere)."""
+    rng = np.random.default_rng(3)
+    ids, depth = render_spheres([((0.0, 0.0, 1.0), 0.04), ((0.06, 0.02, 1.2), 0.04)])
+    noisy = depth + rng.normal(0.0, 0.003, depth.shape)
+    mask = (ids == 1) | ((ids == 2) & (np.arange(512)[None, :] < 290))
+    assert ((ids == 2) & mask).sum() > 0.2 * (ids == 1).sum()
+    pts = CAM.backproject(noisy, ids == 1)
+    est = measure_fruit_rgbd(mask, noisy, CAM, pts, rng=0)
+    assert est.method.startswith("silhouette")
+    assert abs(est.radius - 0.04) < 0.001

@@ -51,6 +51,7 @@ __all__ = [
     "split_by_spheres",
     "split_mask",
     "trim_foreign",
+    "trim_mask",
 ]
 
 
@@ -63,31 +64,38 @@ def split_mask(mask: np.ndarray, pixels: np.ndarray, labels: np.ndarray) -> list
     return [mask & (owner == k + 1) for k in np.unique(labels)]
 
 
-def trim_foreign(
+def trim_foreign(mask: np.ndarray, frustum: Frustum, groups: list[np.ndarray]) -> np.ndarray:
+    """``mask`` less the regions whose points belong to none of the fruit ``groups`` (index
+    arrays into ``frustum``): a colour mask that runs onto a neighbouring fruit, a red leaf or
+    the background keeps those pixels, and an outline fitted to it reads the fruit large. See
+    :func:`trim_mask` for which regions go."""
+    own = np.zeros(len(frustum.points_cam), bool)
+    for g in groups:
+        own[g] = True
+    return trim_mask(mask, frustum.pixels, own)
+
+
+def trim_mask(
     mask: np.ndarray,
-    frustum: Frustum,
-    groups: list[np.ndarray],
+    pixels: np.ndarray,
+    own: np.ndarray,
     *,
     edge_px: int = 3,
     min_share: float = 0.04,
 ) -> np.ndarray:
-    """``mask`` less the regions whose depth shows something other than its fruits.
+    """``mask`` (h, w) bool less the regions of pixels whose depth is not the fruit's.
 
-    A colour mask that runs onto a neighbouring fruit, a red leaf or the background keeps those
-    pixels, and an outline fitted to it reads the fruit large. Their points belong to none of
-    the fruit ``groups`` (index arrays into ``frustum``). A connected region of such pixels is
-    dropped when it is sizeable (at least ``min_share`` of the mask, 12 pixels) and reaches more
-    than ``edge_px`` pixels inside the mask: a thin ring at the mask's edge is the fruit's own
-    limb, where depth sensors mix fruit and background, and stays. Nothing is dropped if that
-    would leave under half of the mask.
+    ``pixels`` (N, 2) are (u, v) of the mask's pixels with depth and ``own`` (N,) bool says
+    which of them lie on the fruit. A connected region of the others is dropped when it is
+    sizeable (at least ``min_share`` of the mask, 12 pixels) and reaches more than ``edge_px``
+    pixels inside the mask: a thin ring at the mask's edge is the fruit's own limb, where depth
+    sensors mix fruit and background, and stays. Nothing is dropped if that would leave under
+    half of the mask.
     """
-    own = np.zeros(len(frustum.points_cam), bool)
-    for g in groups:
-        own[g] = True
     if own.all():
         return mask
     foreign = np.zeros(mask.shape, bool)
-    px = frustum.pixels[~own]
+    px = pixels[~own]
     foreign[px[:, 1], px[:, 0]] = True
     foreign &= mask
     lab, n = ndimage.label(foreign, structure=np.ones((3, 3), bool))

@@ -28,6 +28,7 @@ from pomona.camera import CameraIntrinsics
 from pomona.errors import PomonaError
 from pomona.fit import RansacParams, SphereFit, fit_sphere_ransac
 from pomona.fit.sphere import distances
+from pomona.separate import trim_mask
 from pomona.silhouette import SilhouetteFit, fit_silhouette
 
 log = logging.getLogger(__name__)
@@ -45,6 +46,9 @@ SHAPE_DIAMETER_ERROR = 0.06
 FUSION_LATERAL_SHAPE = 0.1
 SHAPE_CENTER_ERROR = 0.05
 CENTER_FLOOR = 0.0012
+# Mask pixels whose depth lies farther than this (metres) from the fruit's sphere are not the
+# fruit's (apples depart from their sphere by a few millimetres; a neighbour behind, by cm).
+TRIM_DISTANCE = 0.012
 
 
 @dataclass(frozen=True)
@@ -257,6 +261,24 @@ def _sphere_reading(points: np.ndarray, cfg: SizingConfig, rng) -> SphereFit | N
         return None
 
 
+def _trim_to_sphere(
+    mask: np.ndarray, depth_m: np.ndarray, intrinsics: CameraIntrinsics, sph: SphereFit
+) -> np.ndarray:
+    """``mask`` less the sizeable regions whose depth lies outside the fruit's sphere by more
+    than ``TRIM_DISTANCE`` or four times the sphere's RMS residual (noisy depth), see
+    :func:`pomona.separate.trim_mask`."""
+    v, u = np.nonzero(mask & np.isfinite(depth_m) & (depth_m > 0))
+    if len(v) == 0:
+        return mask
+    z = depth_m[v, u]
+    p = np.stack(
+        [(u - intrinsics.cx) / intrinsics.fx * z, (v - intrinsics.cy) / intrinsics.fy * z, z],
+        axis=1,
+    )
+    own = distances(p, sph.center) - sph.radius < max(TRIM_DISTANCE, 4.0 * sph.rmse)
+    return trim_mask(mask, np.stack([u, v], axis=1), own)
+
+
 def _fuse(o: _Outline, sph: SphereFit, sil: SilhouetteFit, cfg: SizingConfig):
     """Outline and sphere that agree, combined by their uncertainties: (centre, its per-axis
     variance, radius, its standard error, diameter)."""
@@ -309,6 +331,11 @@ def measure_fruit_rgbd(
     if points is None:
         points = intrinsics.backproject(depth_m, mask)
 
+    sph = _sphere_reading(points, cfg, rng)
+    if sph is not None and cfg.use_silhouette:
+        # The outline is the colour mask's: regions of it whose depth is off the fruit's sphere
+        # (a neighbour or background the mask ran onto) would read the fruit large.
+        mask = _trim_to_sphere(mask, depth_m, intrinsics, sph)
     sil = None
     if cfg.use_silhouette:
         try:
@@ -331,7 +358,6 @@ def measure_fruit_rgbd(
         )
         sil = None
     outline = _outline_reading(sil, mask, depth_m, intrinsics, cfg) if sil is not None else None
-    sph = _sphere_reading(points, cfg, rng)
     if outline is None and sph is None:
         return None
 
