@@ -78,6 +78,10 @@ class SizingConfig:
         silhouette_floor: systematic floor on the silhouette radius error, pixels.
         sphere_floor: systematic floor on the 3D sphere's radius error, metres (time-of-flight
             depth of fruit is biased by scattering inside the skin by a few millimetres).
+        agree_floor: systematic floor on the difference of the outline's and the sphere's radii,
+            metres, when deciding whether they agree (both read an apple's mean radius, so
+            much of their bias is shared; a wider floor let an outline 7 mm off outvote a
+            well-fitting sphere; set on a held-out synthetic set).
         snap_edges: with the colour image, move the outline onto its colour edges (a mask that
             stops short of the limb reads the fruit small).
         use_silhouette: measure the outline too (False: the 3D sphere alone, as the
@@ -103,6 +107,7 @@ class SizingConfig:
     population_good: float = 0.003
     silhouette_floor: float = 0.3
     sphere_floor: float = 0.003
+    agree_floor: float = 0.001
 
     def ransac(self, **overrides) -> RansacParams:
         """RANSAC parameters of a fruit's sphere: this config's inlier distance and size prior,
@@ -363,7 +368,7 @@ def measure_fruit_rgbd(
 
     if outline is not None and sph is not None:
         agree = abs(sph.radius - outline.radius) < 3 * math.hypot(
-            outline.radius_se, math.hypot(float(sph.radius_std), cfg.sphere_floor)
+            outline.radius_se, math.hypot(float(sph.radius_std), cfg.agree_floor)
         )
         if not agree and _surface_misfit(
             points, sph.center, sph.radius
