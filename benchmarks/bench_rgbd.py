@@ -91,8 +91,9 @@ def make_sets(root: Path, quick: bool) -> list[tuple[str, Path]]:
 
 
 def run_set(folder: Path, segmenter: str, config: road.RGBDConfig, z_out: list | None = None):
-    """(predictions, truths, per-frame timings, frustums clustered) of one set; with true masks,
-    appends each fruit's (diameter error) / (stated std) to ``z_out``."""
+    """(predictions, truths, per-frame timings, frustums clustered) of one set; with ``z_out``,
+    appends (diameter error) / (stated std) of each fruit whose mask matches a truth (IoU >=
+    0.5 with the truth most of its pixels show)."""
     names, truths, _ = read_truth(folder / "truth.json")
     preds, times, clustered = [], [], []
     oracle = TruthMasks()
@@ -115,15 +116,18 @@ def run_set(folder: Path, segmenter: str, config: road.RGBDConfig, z_out: list |
                 masks=np.array([f.mask for f in res.fruits]).reshape(-1, *shape),
             )
         )
-        if segmenter == "truth" and z_out is not None:
+        if z_out is not None:
             t = truths[ref.name]
+            ids = cv2.imread(str(folder / "instances" / f"{ref.name}.png"), -1)
             for f in res.fruits:
-                vals, counts = np.unique(oracle.ids[f.mask], return_counts=True)
+                vals, counts = np.unique(ids[f.mask], return_counts=True)
                 k = np.flatnonzero(t.ids == int(vals[np.argmax(counts)]))
-                if len(k) and not t.ignore[k[0]]:
-                    z_out.append(
-                        (f.estimate.diameter - t.diameters[k[0]]) / f.estimate.diameter_std
-                    )
+                if not len(k) or t.ignore[k[0]]:
+                    continue
+                tm = ids == t.ids[k[0]]
+                if np.count_nonzero(tm & f.mask) < 0.5 * np.count_nonzero(tm | f.mask):
+                    continue
+                z_out.append((f.estimate.diameter - t.diameters[k[0]]) / f.estimate.diameter_std)
         if segmenter == "truth" and len(clustered) < 12:
             clustered += _clustered_frustums(fr, oracle.segment(None), config)
     return preds, [truths[n] for n in names], times, clustered
@@ -255,7 +259,8 @@ def main() -> None:
             config,
             sizing=dataclasses.replace(config.sizing, use_silhouette=False, population_prior=False),
         )
-        z: list[float] = []  # (diameter error) / (stated std), true masks, our sizing
+        # (diameter error) / (stated std) of matched fruits, our sizing, per segmenter.
+        z: dict[str, list[float]] = {"color": [], "truth": []}
         for seg, cfg in (("color", config), ("truth", config), ("paper", paper)):
             allp, allt = [], []
             for name, folder in sets:
@@ -263,7 +268,7 @@ def main() -> None:
                     folder,
                     "color" if seg == "color" else "truth",
                     cfg,
-                    z if seg == "truth" else None,
+                    z.get(seg),
                 )
                 allp += p
                 allt += t
@@ -345,11 +350,13 @@ def main() -> None:
             f"  centre MAE <= 3 mm: {verdict(c.center_mae_mm <= 3.0)} "
             f"({c.center_mae_mm:.2f} mm; truth masks {t.center_mae_mm:.2f} mm)"
         )
-        z = np.asarray(z)
-        print(
-            f"  (uncertainty) diameter error / stated std on true masks: RMS {np.sqrt(np.mean(z**2)):.2f}, "
-            f"{np.mean(np.abs(z) < 2):.0%} within 2 std (n={len(z)}; honest: RMS 1, 95 %)"
-        )
+        for seg, label in (("truth", "true masks"), ("color", "the colour road")):
+            zs = np.asarray(z[seg])
+            print(
+                f"  (uncertainty) diameter error / stated std on {label}: RMS "
+                f"{np.sqrt(np.mean(zs**2)):.2f}, {np.mean(np.abs(zs) < 2):.0%} within 2 std "
+                f"(n={len(zs)}; honest: RMS 1, 95 %)"
+            )
         sc, st = results["color"], results["truth"]
         print(
             f"  split >= 0.95: {verdict(sc.split_rate >= 0.95)} ({sc.split_rate:.3f}; "
