@@ -17,6 +17,7 @@ from pomona.camera import CameraIntrinsics
 from pomona.errors import PomonaError
 from pomona.fit import fit_sphere_ransac
 from pomona.fit.sphere import distances
+from pomona.sizing import trim_to_sphere
 
 if TYPE_CHECKING:
     from pomona.pipelines.rgbd import RGBDConfig
@@ -38,7 +39,9 @@ def grow_masks(
 ) -> list[tuple]:
     """Give each fruit the pixels its colour missed but its depth shows.
 
-    Those are the pixels inside the projected outline of a sphere fitted to the fruit's points,
+    First each mask gives up the regions whose depth lies off its fruit's sphere (a part of a
+    neighbour it took in; :func:`pomona.sizing.trim_to_sphere`). Then it grows by the pixels
+    inside the projected outline of a sphere fitted to the fruit's points,
     whose depth lies on that sphere's camera-facing half (within ``cfg.grow_tolerance``, or 2.5
     robust sigmas of the fruit's points about the sphere where the depth is noisier, at most
     15 mm), that no other fruit holds, and that connect to its mask.
@@ -53,28 +56,29 @@ def grow_masks(
         The candidates in the same order, grown ones with a larger window, mask and points.
     """
     h, w = depth.shape
-    claimed = np.zeros((h, w), bool)
-    for win, m, *_ in candidates:
-        claimed[win[0] : win[1], win[2] : win[3]] |= m
     # A rough sphere is enough to say where to look (the sizing fits the fruit properly).
     params = cfg.sizing.ransac(
         min_support_fraction=0.5, local_optimisation=False, max_iterations=500
     )
+    spheres = [_rough_sphere(pts, params, rng) for _win, _m, _inst, pts in candidates]
+    # A mask that took in part of a neighbour (its depth off this fruit's sphere) gives it back
+    # first, so that the neighbour can grow into it.
+    candidates = [
+        (win, _trim(m, win, depth, intrinsics, fit[0]), inst, pts)
+        if fit is not None
+        else (win, m, inst, pts)
+        for (win, m, inst, pts), fit in zip(candidates, spheres, strict=True)
+    ]
+    claimed = np.zeros((h, w), bool)
+    for win, m, *_ in candidates:
+        claimed[win[0] : win[1], win[2] : win[3]] |= m
     out = []
-    for win, m, inst, pts in candidates:
-        if len(pts) < 30:
+    for (win, m, inst, pts), fit in zip(candidates, spheres, strict=True):
+        if fit is None:
             out.append((win, m, inst, pts))
             continue
-        sub = pts if len(pts) <= 300 else pts[rng.choice(len(pts), 300, replace=False)]
-        try:
-            sph = fit_sphere_ransac(sub, params, rng=rng)
-        except PomonaError:
-            out.append((win, m, inst, pts))
-            continue
+        sph, sub = fit
         c, r = sph.center, sph.radius
-        if c[2] <= r:
-            out.append((win, m, inst, pts))
-            continue
         # The depth's own noise on this fruit (stereo depth is several times noisier than
         # time of flight) widens the tolerance, up to a limit.
         res = distances(sub, c) - r
@@ -118,3 +122,24 @@ def grow_masks(
         new_pts = np.concatenate([pts, q[add[cand]]])
         out.append((nwin, full | add, inst, new_pts))
     return out
+
+
+def _rough_sphere(pts: np.ndarray, params, rng: np.random.Generator):
+    """(sphere, the points it was fitted to) of a fruit's (N, 3) points, or None (too few points,
+    no sphere, or one around the camera)."""
+    if len(pts) < 30:
+        return None
+    sub = pts if len(pts) <= 300 else pts[rng.choice(len(pts), 300, replace=False)]
+    try:
+        sph = fit_sphere_ransac(sub, params, rng=rng)
+    except PomonaError:
+        return None
+    if sph.center[2] <= sph.radius:
+        return None
+    return sph, sub
+
+
+def _trim(m, win, depth, intrinsics: CameraIntrinsics, sph) -> np.ndarray:
+    """:func:`pomona.sizing.trim_to_sphere` of the window ``win`` (y0, y1, x0, x1) mask ``m``."""
+    cam = intrinsics.crop(win[2], win[0], win[3] - win[2], win[1] - win[0])
+    return trim_to_sphere(m, depth[win[0] : win[1], win[2] : win[3]], cam, sph)

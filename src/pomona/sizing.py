@@ -266,7 +266,7 @@ def _sphere_reading(points: np.ndarray, cfg: SizingConfig, rng) -> SphereFit | N
         return None
 
 
-def _trim_to_sphere(
+def trim_to_sphere(
     mask: np.ndarray, depth_m: np.ndarray, intrinsics: CameraIntrinsics, sph: SphereFit
 ) -> np.ndarray:
     """``mask`` less the sizeable regions whose depth lies outside the fruit's sphere by more
@@ -340,7 +340,7 @@ def measure_fruit_rgbd(
     if sph is not None and cfg.use_silhouette:
         # The outline is the colour mask's: regions of it whose depth is off the fruit's sphere
         # (a neighbour or background the mask ran onto) would read the fruit large.
-        mask = _trim_to_sphere(mask, depth_m, intrinsics, sph)
+        mask = trim_to_sphere(mask, depth_m, intrinsics, sph)
     sil = None
     if cfg.use_silhouette:
         try:
