@@ -110,3 +110,47 @@ def test_a_mask_that_runs_onto_a_fruit_behind_is_trimmed():
     ring = (ids == 1) & ~ndimage.binary_erosion(ids == 1, iterations=2)
     keep = np.flatnonzero(~ring[fr.pixels[:, 1], fr.pixels[:, 0]] & (fr.points_cam[:, 2] < 1.1))
     assert np.array_equal(trim_foreign(mask & (ids == 1), fr, [keep]), ids == 1)
+
+
+def test_a_neighbour_gets_back_what_the_front_fruit_took():
+    """The front fruit's mask took in a third of the fruit behind it; that part's depth is off
+    the front fruit's sphere, so it is given back, and the fruit behind grows into it."""
+    front, back = ((-0.035, 0.0, 1.0), 0.04), ((0.045, 0.0, 1.05), 0.04)
+    ids, depth = render_spheres([front, back])
+    u = np.arange(512)[None, :]
+    b = ids == 2
+    cols = np.flatnonzero(b.any(axis=0))
+    cut = cols[0] + (cols[-1] - cols[0]) // 3
+    taken = b & (u <= cut)
+    res = _run(ids, depth, (ids == 1) | taken, b & ~taken)
+    assert len(res.fruits) == 2
+    f_front, f_back = sorted(res.fruits, key=lambda f: f.estimate.center[2])
+    assert (f_front.mask & taken).sum() < 0.1 * taken.sum()
+    assert (f_back.mask & b).sum() > 0.9 * b.sum()
+    for f in (f_front, f_back):
+        assert abs(f.estimate.diameter - 0.08) < 0.003
+
+
+def test_grow_masks_gives_a_neighbour_back_its_pixels():
+    """grow_masks on its own: the front fruit's mask holds a third of the fruit behind (its
+    points do not), so that part leaves it and the fruit behind grows into it."""
+    from pomona.grow import grow_masks
+
+    front, back = ((-0.035, 0.0, 1.0), 0.04), ((0.045, 0.0, 1.05), 0.04)
+    ids, depth = render_spheres([front, back])
+    b = ids == 2
+    cols = np.flatnonzero(b.any(axis=0))
+    taken = b & (np.arange(512)[None, :] <= cols[0] + (cols[-1] - cols[0]) // 3)
+    win = (0, 424, 0, 512)
+    cands = [
+        (win, (ids == 1) | taken, None, CAM.backproject(depth, ids == 1)),
+        (win, b & ~taken, None, CAM.backproject(depth, b & ~taken)),
+    ]
+    out = grow_masks(cands, depth, CAM, RGBDConfig(), np.random.default_rng(0))
+    (w0, m0, _, _), (w1, m1, _, _) = out
+    full0 = np.zeros_like(b)
+    full0[w0[0] : w0[1], w0[2] : w0[3]] = m0
+    full1 = np.zeros_like(b)
+    full1[w1[0] : w1[1], w1[2] : w1[3]] = m1
+    assert (full0 & taken).sum() < 0.05 * taken.sum()
+    assert (full1 & taken).sum() > 0.9 * taken.sum()
