@@ -146,3 +146,21 @@ def test_mask_onto_a_fruit_behind_is_not_read_as_the_outline():
     est = measure_fruit_rgbd(mask, noisy, CAM, pts, rng=0)
     assert est.method.startswith("silhouette")
     assert abs(est.radius - 0.04) < 0.001
+
+
+def test_disagreeing_readings_state_a_wider_uncertainty():
+    """state_disagreement: a final diameter 10 mm off the fruit's own sphere states at least
+    half that as its uncertainty; the measurement itself, and agreeing fruits, are unchanged."""
+    from dataclasses import replace
+
+    from pomona.sizing import state_disagreement
+
+    ids, depth = render_spheres([((0.0, 0.0, 1.1), 0.04)])
+    est = measure_fruit_rgbd(ids == 1, depth, CAM, rng=0)
+    off = replace(est, diameter=2 * est.sphere.radius + 0.010)
+    same, wide = state_disagreement([est, off])
+    assert same.diameter_std == pytest.approx(est.diameter_std, rel=0.05)
+    assert wide.diameter == off.diameter and np.array_equal(wide.center, off.center)
+    assert wide.diameter_std >= 0.005 and wide.confidence < off.confidence
+    (bare,) = state_disagreement([replace(off, sphere=None)])
+    assert bare.diameter_std == off.diameter_std

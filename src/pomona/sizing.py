@@ -46,6 +46,9 @@ SHAPE_DIAMETER_ERROR = 0.06
 FUSION_LATERAL_SHAPE = 0.1
 SHAPE_CENTER_ERROR = 0.05
 CENTER_FLOOR = 0.0012
+# Share of the gap between a fruit's final diameter and its 3D sphere's that joins its stated
+# uncertainty (see state_disagreement).
+DISAGREEMENT = 0.5
 # Mask pixels whose depth lies farther than this (metres) from the fruit's sphere are not the
 # fruit's (apples depart from their sphere by a few millimetres; a neighbour behind, by cm).
 TRIM_DISTANCE = 0.012
@@ -488,4 +491,26 @@ def shrink_to_population(
                 method=e.method + "+prior",
             )
         )
+    return out
+
+
+def state_disagreement(estimates: list[FruitEstimate]) -> list[FruitEstimate]:
+    """Each estimate with the disagreement of its readings added to its stated uncertainty.
+
+    Where the final diameter and the fruit's own 3D sphere differ by ``delta``, ``DISAGREEMENT
+    * delta`` joins ``diameter_std`` in quadrature (and the confidence follows): two readings of
+    one fruit that differ say how far either may be off, which the fits' own statistics cannot
+    (a colour mask that stops short of the fruit or runs onto a neighbour). Applied after
+    :func:`shrink_to_population`, so that it changes what is stated, not what is measured; set so
+    that errors over stated uncertainties have about unit RMS through the colour segmenter on
+    synthetic sets (``benchmarks/bench_rgbd.py``).
+    """
+    out = []
+    for e in estimates:
+        if e.sphere is None:
+            out.append(e)
+            continue
+        delta = abs(2.0 * float(e.sphere.radius) - e.diameter)
+        std = math.hypot(e.diameter_std, DISAGREEMENT * delta)
+        out.append(replace(e, diameter_std=std, confidence=math.exp(-(std / e.diameter) / 0.1)))
     return out

@@ -25,7 +25,13 @@ from pomona.frustum import frustum_points
 from pomona.grow import grow_masks
 from pomona.segment2d import Instance, Segmenter, make_segmenter
 from pomona.separate import separate_fruits
-from pomona.sizing import FruitEstimate, SizingConfig, measure_fruit_rgbd, shrink_to_population
+from pomona.sizing import (
+    FruitEstimate,
+    SizingConfig,
+    measure_fruit_rgbd,
+    shrink_to_population,
+    state_disagreement,
+)
 
 log = logging.getLogger(__name__)
 
@@ -255,6 +261,7 @@ def process_frame(
     shrunk = shrink_to_population(
         [f.estimate for f in fruits], cfg.sizing, points=[f.points for f in fruits]
     )
+    shrunk = state_disagreement(shrunk)
     fruits = [dataclasses.replace(f, estimate=e) for f, e in zip(fruits, shrunk, strict=True)]
     t["fit"] = time.perf_counter() - t0
     return FrameResult(name, tuple(fruits), t, len(instances))
