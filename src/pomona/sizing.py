@@ -208,6 +208,11 @@ def _depth_gap(points: np.ndarray, center: np.ndarray, radius: float) -> float:
     return float(np.median(rng_obs[hit] - (b[hit] - np.sqrt(disc[hit]))))
 
 
+def _confidence(diameter_std: float, diameter: float) -> float:
+    """``FruitEstimate.confidence``: exp(-relative standard error / 0.1), in (0, 1]."""
+    return float(math.exp(-(diameter_std / diameter) / 0.1))
+
+
 def _surface_misfit(points: np.ndarray, center: np.ndarray, radius: float) -> float:
     """Median absolute distance (m) of (N, 3) points from a sphere's surface."""
     d = np.abs(distances(points, center) - radius)
@@ -423,7 +428,7 @@ def measure_fruit_rgbd(
         dist = float(np.linalg.norm(center))
         area_full = math.pi * (intrinsics.fx * r / max(dist - r, 1e-6)) ** 2
         vis = float(min(1.0, mask.sum() / area_full))
-    confidence = math.exp(-(d_se / diam) / 0.1)
+    confidence = _confidence(d_se, diam)
     return FruitEstimate(
         center=np.asarray(center, float),
         diameter=float(diam),
@@ -487,7 +492,7 @@ def shrink_to_population(
                 diameter=float(d),
                 diameter_std=float(d_std),
                 center_std=np.hypot(e.center_std, 0.5 * d_std),
-                confidence=float(math.exp(-(d_std / d) / 0.1)),
+                confidence=_confidence(d_std, d),
                 method=e.method + "+prior",
             )
         )
@@ -512,5 +517,5 @@ def state_disagreement(estimates: list[FruitEstimate]) -> list[FruitEstimate]:
             continue
         delta = abs(2.0 * float(e.sphere.radius) - e.diameter)
         std = math.hypot(e.diameter_std, DISAGREEMENT * delta)
-        out.append(replace(e, diameter_std=std, confidence=math.exp(-(std / e.diameter) / 0.1)))
+        out.append(replace(e, diameter_std=std, confidence=_confidence(std, e.diameter)))
     return out
