@@ -214,3 +214,31 @@ def test_single_frame_with_preset(tmp_path, capsys):
     assert (out / "overlays" / "c.png").is_file()
     rc, _, err = _run(capsys, [*base, "--intrinsics", "kinect_v2", "--quiet"])
     assert rc == 2 and "1920x1080" in err
+
+
+def test_fruit_without_depth_is_reported(tmp_path, capsys):
+    """Two red fruits, one outside the depth camera's view (no depth there, as at the sides of
+    an Azure Kinect's colour image): one is measured, the other counted and reported."""
+    from pomona.io.rgbd import write_intrinsics
+    from spheres import CAM, render_spheres
+
+    ids, depth = render_spheres([((-0.1, 0.0, 1.0), 0.04), ((0.3, 0.0, 1.0), 0.04)])
+    color = np.zeros((*ids.shape, 3), np.uint8)
+    color[:] = (40, 110, 40)
+    color[ids > 0] = (170, 30, 30)
+    depth[:, 330:] = 0.0  # the right of the image is outside the depth camera's view
+    assert not (depth[ids == 2] > 0).any()
+    write_color_png(tmp_path / "c.png", color)
+    write_depth_png(tmp_path / "d.png", depth)
+    write_intrinsics(tmp_path, CAM)
+    out = tmp_path / "out"
+    argv = ["rgbd", "--color", tmp_path / "c.png", "--depth", tmp_path / "d.png",
+            "--intrinsics", tmp_path / "intrinsics.json", "--out", out, "--quiet"]  # fmt: skip
+    rc, stdout, err = _run(capsys, argv)
+    assert rc == 0, err
+    doc = json.loads((out / "fruits.json").read_text())
+    assert len(doc["fruits"]) == 1 and abs(doc["fruits"][0]["diameter_mm"] - 80) < 3
+    assert doc["instances_without_depth"] == 1
+    assert "1 fruit-coloured region(s) had no depth" in stdout
+    frame = json.loads(next((out / "frames").glob("*.json")).read_text())
+    assert frame["instances"] == 2 and frame["instances_without_depth"] == 1

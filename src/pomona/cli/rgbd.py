@@ -168,6 +168,11 @@ def run(args: argparse.Namespace) -> int:
         f"{len(summary.reused)} reused from an earlier run, {len(summary.failed)} skipped); "
         f"results in {args.out}/fruits.json, report in {args.out}/report.html"
     )
+    if summary.no_depth:
+        print(
+            f"{summary.no_depth} fruit-coloured region(s) had no depth to locate them (outside "
+            "the depth camera's field of view, or in depth holes) and were not measured"
+        )
     if summary.records and not args.quiet:
         from pomona.grading import grade
 

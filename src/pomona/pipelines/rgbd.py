@@ -119,12 +119,18 @@ class FruitDetection:
 
 @dataclass(frozen=True)
 class FrameResult:
-    """The fruits of one frame and the time each stage took (seconds)."""
+    """The fruits of one frame and the time each stage took (seconds).
+
+    ``n_instances``: the 2D instances the segmenter gave; ``n_no_depth``: those of them with too
+    few depth readings to be located (outside the depth camera's field of view, which on an
+    Azure Kinect is narrower than the colour camera's, or in a hole of the depth image).
+    """
 
     name: str
     fruits: tuple[FruitDetection, ...]
     timings: dict
     n_instances: int
+    n_no_depth: int = 0
 
 
 _WINDOW_MARGIN_PX = 8
@@ -211,6 +217,7 @@ def process_frame(
     h, w = depth.shape
     # Each candidate: (window, mask in the window, instance, points).
     candidates = []
+    n_no_depth = 0
     for inst in instances:
         win = _window(inst.mask, _WINDOW_MARGIN_PX)
         cam = _camera(intrinsics, win)
@@ -220,6 +227,7 @@ def process_frame(
         t["frustum"] += time.perf_counter() - t0
         n = len(fr.points_cam)
         if n < cfg.min_points:
+            n_no_depth += 1
             continue
         t0 = time.perf_counter()
         parts = separate_fruits(fr, mask, cam, cfg, rng)
@@ -264,7 +272,7 @@ def process_frame(
     shrunk = state_disagreement(shrunk)
     fruits = [dataclasses.replace(f, estimate=e) for f, e in zip(fruits, shrunk, strict=True)]
     t["fit"] = time.perf_counter() - t0
-    return FrameResult(name, tuple(fruits), t, len(instances))
+    return FrameResult(name, tuple(fruits), t, len(instances), n_no_depth)
 
 
 # --- sequences -------------------------------------------------------------------------------

@@ -6,7 +6,9 @@ Layout of the output folder ``OUT``::
     OUT/overlays/NAME.png    the frame with each fruit's outline, id and diameter
     OUT/clouds/NAME.ply      the fruits' points (coloured by fruit) and their fitted spheres
     OUT/fruits.json          every fruit of every frame, the pomona version, the resolved options,
-                             and ``failed_frames``: the frames skipped, ``{"frame", "error"}`` each
+                             ``failed_frames``: the frames skipped, ``{"frame", "error"}`` each,
+                             and ``instances_without_depth``: fruit-coloured regions with no depth
+                             to locate them (outside the depth camera's view, depth holes)
     OUT/fruits.csv           one row per fruit
     OUT/report.html          counts, sizes, EU size bands, overlays and a table
 
@@ -42,13 +44,15 @@ ProgressFn = Callable[[int, int, str], None]
 
 @dataclass(frozen=True)
 class SequenceSummary:
-    """What a run did: fruit records, frames done, skipped (already done) and failed."""
+    """What a run did: fruit records, frames done, skipped (already done) and failed, and how
+    many 2D instances had no depth to locate them (see :class:`FrameResult`)."""
 
     records: tuple[dict, ...]
     done: tuple[str, ...]
     reused: tuple[str, ...]
     failed: tuple[tuple[str, str], ...]
     timings: dict
+    no_depth: int = 0
 
 
 def config_dict(config: RGBDConfig) -> dict:
@@ -117,6 +121,7 @@ def run_sequence(
     total = n_frames or len(frames)
     records: list[dict] = []
     done, reused, failed = [], [], []
+    no_depth = 0
     times: dict[str, float] = {}
     for i, item in enumerate(frames):
         name = item.name
@@ -128,6 +133,7 @@ def run_sequence(
                     if not isinstance(prev["fruits"], list):
                         raise TypeError("'fruits' is not a list")
                     records += prev["fruits"]
+                    no_depth += int(prev.get("instances_without_depth", 0))
                     reused.append(name)
                     log.info("frame %s: done in an earlier run, skipped", name)
                     if progress:
@@ -165,16 +171,27 @@ def run_sequence(
         write_json_atomic(
             path,
             to_jsonable(
-                {"frame": name, "options": options, "fruits": recs, "timings": result.timings}
+                {
+                    "frame": name,
+                    "options": options,
+                    "fruits": recs,
+                    "instances": result.n_instances,
+                    "instances_without_depth": result.n_no_depth,
+                    "timings": result.timings,
+                }
             ),
         )
         for k, v in result.timings.items():
             times[k] = times.get(k, 0.0) + v
         records += recs
+        no_depth += result.n_no_depth
         done.append(name)
         if progress:
             progress(i + 1, total, name)
     failed_doc = [{"frame": n, "error": e} for n, e in failed]
-    write_results(out, records, options=options, extra={"failed_frames": failed_doc})
+    extra = {"failed_frames": failed_doc, "instances_without_depth": no_depth}
+    write_results(out, records, options=options, extra=extra)
     write_run_report(out, n_frames=len(done) + len(reused), title=title)
-    return SequenceSummary(tuple(records), tuple(done), tuple(reused), tuple(failed), times)
+    return SequenceSummary(
+        tuple(records), tuple(done), tuple(reused), tuple(failed), times, no_depth
+    )
