@@ -334,7 +334,7 @@ class ColorSegmenter:
             m8 = cv2.morphologyEx(m8, cv2.MORPH_CLOSE, _disk(r_close))
         mask = m8.astype(bool)
         if cfg.fill_holes:
-            mask = ndimage.binary_fill_holes(mask)
+            mask = _fill_holes(mask)
         return _remove_small(mask, self._min_area(mask.shape, with_depth))
 
     def _min_area(self, shape: tuple[int, int], with_depth: bool = False) -> int:
@@ -508,8 +508,19 @@ def _median_depth(depth: np.ndarray, sel: np.ndarray) -> float:
 
 def _nearest(x: np.ndarray, c: np.ndarray) -> np.ndarray:
     """(P,) index of the nearest of centres (K, 3) for each of points (P, 3); ``|x|^2`` is the
-    same for every centre, so only ``|c|^2 - 2 x.c`` is compared."""
-    return np.argmin(np.sum(c * c, axis=1)[None, :] - 2.0 * (x @ c.T), axis=1)
+    same for every centre, so only ``|c|^2 - 2 x.c`` is compared, one centre at a time (a few
+    vector passes instead of an argmin along a short axis); ties go to the first centre."""
+    cols = [np.ascontiguousarray(x[:, j]) for j in range(3)]
+    best = idx = None
+    for k, ck in enumerate(c):
+        s = float(ck @ ck) - 2.0 * (cols[0] * ck[0] + cols[1] * ck[1] + cols[2] * ck[2])
+        if best is None:
+            best, idx = s, np.zeros(len(s), np.int64)
+            continue
+        closer = s < best
+        idx[closer] = k
+        np.minimum(best, s, out=best)
+    return idx
 
 
 def _sqdist(x: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -528,6 +539,16 @@ def _kmeans_pp_init(x: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarr
             centres.append(x[rng.choice(len(x), p=d / total)])
         d = np.minimum(d, np.sum((x - centres[-1]) ** 2, axis=1))
     return np.array(centres, dtype=np.float64)
+
+
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``mask`` (h, w) bool with its holes filled: background not 4-connected to the border
+    (as ``scipy.ndimage.binary_fill_holes``, by OpenCV's flood fill, several times faster)."""
+    h, w = mask.shape
+    pad = np.zeros((h + 2, w + 2), np.uint8)
+    pad[1:-1, 1:-1] = mask
+    cv2.floodFill(pad, None, (0, 0), 1)
+    return mask | (pad[1:-1, 1:-1] == 0)
 
 
 def _remove_small(mask: np.ndarray, min_area: int) -> np.ndarray:
