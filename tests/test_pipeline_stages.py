@@ -154,3 +154,26 @@ def test_grow_masks_gives_a_neighbour_back_its_pixels():
     full1[w1[0] : w1[1], w1[2] : w1[3]] = m1
     assert (full0 & taken).sum() < 0.05 * taken.sum()
     assert (full1 & taken).sum() > 0.9 * taken.sum()
+
+
+def test_a_mask_that_misses_most_of_the_fruit_grows_in_two_rounds():
+    """A colour mask that caught only a third of the fruit (its shadowed side lost): the first
+    growth, about that cap's sphere, finds part of the rest; the sphere refitted on the grown
+    fruit finds the rest."""
+    import pomona.grow as grow
+
+    ids, depth = render_spheres([((0.0, 0.0, 1.0), 0.04)])
+    depth = depth + np.random.default_rng(4).normal(0.0, 0.003, depth.shape)
+    full = ids == 1
+    cols = np.flatnonzero(full.any(axis=0))
+    third = full & (np.arange(512)[None, :] < cols[0] + (cols[-1] - cols[0]) // 3)
+    (f,) = _run(ids, depth, third).fruits
+    assert (f.mask & full).sum() > 0.95 * full.sum()
+    assert abs(f.estimate.diameter - 0.08) < 0.003
+    rounds = grow._GROW_ROUNDS
+    try:
+        grow._GROW_ROUNDS = 1
+        (g,) = _run(ids, depth, third).fruits
+    finally:
+        grow._GROW_ROUNDS = rounds
+    assert (g.mask & full).sum() < 0.93 * full.sum()

@@ -16,7 +16,7 @@ from scipy import ndimage
 from pomona.camera import CameraIntrinsics
 from pomona.errors import PomonaError
 from pomona.fit import fit_sphere_ransac
-from pomona.fit.sphere import distances
+from pomona.fit.sphere import distances, refine_sphere
 from pomona.sizing import trim_to_sphere
 
 if TYPE_CHECKING:
@@ -28,6 +28,10 @@ __all__ = ["grow_masks"]
 # sphere, and at most _MAX_TOLERANCE metres.
 _NOISE_FACTOR = 2.5
 _MAX_TOLERANCE = 0.015
+# Growth rounds, the fruit's sphere refitted on the grown mask's points between them, as long as
+# a round grows the mask by at least _REGROW_SHARE.
+_GROW_ROUNDS = 2
+_REGROW_SHARE = 0.1
 
 
 def grow_masks(
@@ -84,44 +88,65 @@ def grow_masks(
         res = distances(sub, c) - r
         spread = 1.4826 * float(np.median(np.abs(res - np.median(res))))
         tol = min(max(cfg.grow_tolerance, _NOISE_FACTOR * spread), _MAX_TOLERANCE)
-        uc, vc = intrinsics.project(c[None])[0]
-        rad = 1.1 * intrinsics.fx * r / math.sqrt(c @ c - r * r) + 1.0
-        nwin = (
-            max(0, min(win[0], int(vc - rad) - 1)),
-            min(h, max(win[1], int(vc + rad) + 2)),
-            max(0, min(win[2], int(uc - rad) - 1)),
-            min(w, max(win[3], int(uc + rad) + 2)),
-        )
-        full = np.zeros((nwin[1] - nwin[0], nwin[3] - nwin[2]), bool)
-        full[win[0] - nwin[0] : win[1] - nwin[0], win[2] - nwin[2] : win[3] - nwin[2]] = m
-        vv, uu = np.mgrid[nwin[0] : nwin[1], nwin[2] : nwin[3]]
-        z = depth[nwin[0] : nwin[1], nwin[2] : nwin[3]]
-        inside = (uu - uc) ** 2 + (vv - vc) ** 2 <= rad * rad
-        cand = inside & ~full & ~claimed[nwin[0] : nwin[1], nwin[2] : nwin[3]] & (z > 0)
-        if not cand.any():
-            out.append((win, m, inst, pts))
-            continue
-        zc = z[cand]
-        x = (uu[cand] - intrinsics.cx) / intrinsics.fx * zc
-        y = (vv[cand] - intrinsics.cy) / intrinsics.fy * zc
-        q = np.stack([x, y, zc], axis=1)
-        on = np.abs(distances(q, c) - r) < tol
-        on &= np.sqrt(x * x + y * y + zc * zc) < np.linalg.norm(c)  # the camera-facing half
-        grown = np.zeros_like(cand)
-        grown[cand] = on
-        if not grown.any():
-            out.append((win, m, inst, pts))
-            continue
-        lab, _ = ndimage.label(grown | full)
-        keep = np.isin(lab, np.unique(lab[full]))
-        add = keep & grown
-        if not add.any():
-            out.append((win, m, inst, pts))
-            continue
-        # q holds the candidate pixels' points in row-major order, as add[cand] does.
-        new_pts = np.concatenate([pts, q[add[cand]]])
-        out.append((nwin, full | add, inst, new_pts))
+        for _round in range(_GROW_ROUNDS):
+            grown = _grow_one(win, m, c, r, tol, depth, intrinsics, claimed)
+            if grown is None:
+                break
+            area = int(m.sum())
+            win, m, added = grown
+            pts = np.concatenate([pts, added])
+            if int(m.sum()) < (1.0 + _REGROW_SHARE) * area:
+                break
+            # The mask had stopped well short of the fruit, so its sphere is that of a cap and
+            # small: refit it on the grown fruit (its points near the old sphere), look again.
+            near = pts[np.abs(distances(pts, c) - r) < tol]
+            if len(near) < 30:
+                break
+            c, r, _res, _cov = refine_sphere(near, c, r)
+            if not (np.isfinite(r) and 0 < r < c[2]):
+                break
+        out.append((win, m, inst, pts))
     return out
+
+
+def _grow_one(win, m, c, r, tol, depth, intrinsics: CameraIntrinsics, claimed):
+    """One growth of the window ``win`` (y0, y1, x0, x1) mask ``m`` about the sphere (``c`` (3,),
+    ``r``, metres): ``(new window, new mask, the added pixels' points (K, 3))``, or None when
+    nothing is added (see :func:`grow_masks`)."""
+    h, w = depth.shape
+    uc, vc = intrinsics.project(c[None])[0]
+    rad = 1.1 * intrinsics.fx * r / math.sqrt(c @ c - r * r) + 1.0
+    nwin = (
+        max(0, min(win[0], int(vc - rad) - 1)),
+        min(h, max(win[1], int(vc + rad) + 2)),
+        max(0, min(win[2], int(uc - rad) - 1)),
+        min(w, max(win[3], int(uc + rad) + 2)),
+    )
+    full = np.zeros((nwin[1] - nwin[0], nwin[3] - nwin[2]), bool)
+    full[win[0] - nwin[0] : win[1] - nwin[0], win[2] - nwin[2] : win[3] - nwin[2]] = m
+    vv, uu = np.mgrid[nwin[0] : nwin[1], nwin[2] : nwin[3]]
+    z = depth[nwin[0] : nwin[1], nwin[2] : nwin[3]]
+    inside = (uu - uc) ** 2 + (vv - vc) ** 2 <= rad * rad
+    cand = inside & ~full & ~claimed[nwin[0] : nwin[1], nwin[2] : nwin[3]] & (z > 0)
+    if not cand.any():
+        return None
+    zc = z[cand]
+    x = (uu[cand] - intrinsics.cx) / intrinsics.fx * zc
+    y = (vv[cand] - intrinsics.cy) / intrinsics.fy * zc
+    q = np.stack([x, y, zc], axis=1)
+    on = np.abs(distances(q, c) - r) < tol
+    on &= np.sqrt(x * x + y * y + zc * zc) < np.linalg.norm(c)  # the camera-facing half
+    grown = np.zeros_like(cand)
+    grown[cand] = on
+    if not grown.any():
+        return None
+    lab, _ = ndimage.label(grown | full)
+    keep = np.isin(lab, np.unique(lab[full]))
+    add = keep & grown
+    if not add.any():
+        return None
+    # q holds the candidate pixels' points in row-major order, as add[cand] does.
+    return nwin, full | add, q[add[cand]]
 
 
 def _rough_sphere(pts: np.ndarray, params, rng: np.random.Generator):
