@@ -48,7 +48,9 @@ def grow_masks(
     inside the projected outline of a sphere fitted to the fruit's points,
     whose depth lies on that sphere's camera-facing half (within ``cfg.grow_tolerance``, or 2.5
     robust sigmas of the fruit's points about the sphere where the depth is noisier, at most
-    15 mm), that no other fruit holds, and that connect to its mask.
+    15 mm), that no other fruit holds, and that connect to its mask. A mask that grew by more
+    than a tenth grows once more about the sphere refitted on its grown points (the sphere of a
+    cap the colour cut short is small).
 
     Args:
         candidates: ``(window, mask, instance, points)`` per fruit: ``window`` (y0, y1, x0, x1)
