@@ -118,8 +118,12 @@ class ColorSegmenterConfig:
     """A piece whose two Otsu depth classes differ by more than this (m) holds two fruits."""
     min_compactness: float = 0.3
     """Instances whose area over their enclosing circle's area is lower are dropped (branches)."""
+    min_compactness_depth: float = 0.22
+    """``min_compactness`` when depth is given (the 3D stages check each instance's points)."""
     min_score: float = 0.3
     """Instances scoring lower are dropped."""
+    min_score_depth: float = 0.2
+    """``min_score`` when depth is given."""
 
     def __post_init__(self) -> None:
         if self.fruit_color not in _COLORS:
@@ -158,10 +162,11 @@ class ColorSegmenterConfig:
             raise InputError(
                 f"ColorSegmenterConfig.merge_ratio must be in (0, 1], got {self.merge_ratio}"
             )
-        if not 0 <= self.min_score <= 1:
-            raise InputError(
-                f"ColorSegmenterConfig.min_score must be in [0, 1], got {self.min_score}"
-            )
+        for name in ("min_score", "min_score_depth", "min_compactness", "min_compactness_depth"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise InputError(
+                    f"ColorSegmenterConfig.{name} must be in [0, 1], got {getattr(self, name)}"
+                )
         if self.strong_pixel_chroma < self.min_pixel_chroma:
             raise InputError(
                 "ColorSegmenterConfig: strong_pixel_chroma must be >= min_pixel_chroma"
@@ -382,7 +387,7 @@ class ColorSegmenter:
                 if area < min_area:
                     continue
                 score = self._score(piece, csub, with_depth=depth is not None)
-                if score < cfg.min_score:
+                if score < (cfg.min_score if depth is None else cfg.min_score_depth):
                     continue
                 full = np.zeros((h, w), dtype=bool)
                 full[y0:y1, x0:x1] = piece
@@ -398,7 +403,7 @@ class ColorSegmenter:
         pts = cv2.findNonZero(piece.astype(np.uint8))
         (_, _), r = cv2.minEnclosingCircle(pts)
         compact = min(1.0, piece.sum() / (math.pi * (r + 0.5) ** 2)) if r > 0 else 0.0
-        if compact < cfg.min_compactness:
+        if compact < (cfg.min_compactness_depth if with_depth else cfg.min_compactness):
             return 0.0
         return float(np.sqrt(likelihood * compact))
 
