@@ -85,6 +85,9 @@ def test_protocol_and_registry():
         make_segmenter("color", not_an_option=3)
     with pytest.raises(InputError, match="fruit_color"):
         ColorSegmenterConfig(fruit_color="blue")
+    for name in ("min_score", "min_score_depth", "min_compactness", "min_compactness_depth"):
+        with pytest.raises(InputError, match=name):
+            ColorSegmenterConfig(**{name: 1.5})
 
 
 def test_separate_red_discs_found_with_accurate_masks():
