@@ -118,7 +118,11 @@ def run_set(folder: Path, segmenter: str, config: road.RGBDConfig, z_out: list |
         )
         if z_out is not None:
             t = truths[ref.name]
-            ids = cv2.imread(str(folder / "instances" / f"{ref.name}.png"), -1)
+            ids = (
+                oracle.ids
+                if segmenter == "truth"
+                else cv2.imread(str(folder / "instances" / f"{ref.name}.png"), -1)
+            )
             for f in res.fruits:
                 vals, counts = np.unique(ids[f.mask], return_counts=True)
                 k = np.flatnonzero(t.ids == int(vals[np.argmax(counts)]))

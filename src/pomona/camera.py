@@ -162,7 +162,10 @@ class CameraIntrinsics:
         if mask is not None:
             valid &= np.asarray(mask, dtype=bool)
         v, u = np.nonzero(valid)
-        z = depth_m[v, u]
+        return self.points_at(u, v, depth_m[v, u])
+
+    def points_at(self, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """(N, 3) camera-frame points (metres) of pixels (u, v) (N,) each at depth ``z`` (N,)."""
         return np.stack([(u - self.cx) / self.fx * z, (v - self.cy) / self.fy * z, z], axis=1)
 
     def project(self, points: np.ndarray) -> np.ndarray:

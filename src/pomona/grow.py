@@ -32,6 +32,7 @@ _MAX_TOLERANCE = 0.015
 # a round grows the mask by at least _REGROW_SHARE.
 _GROW_ROUNDS = 2
 _REGROW_SHARE = 0.1
+_ORIGIN = np.zeros(3)
 
 
 def grow_masks(
@@ -132,12 +133,9 @@ def _grow_one(win, m, c, r, tol, depth, intrinsics: CameraIntrinsics, claimed):
     cand = inside & ~full & ~claimed[nwin[0] : nwin[1], nwin[2] : nwin[3]] & (z > 0)
     if not cand.any():
         return None
-    zc = z[cand]
-    x = (uu[cand] - intrinsics.cx) / intrinsics.fx * zc
-    y = (vv[cand] - intrinsics.cy) / intrinsics.fy * zc
-    q = np.stack([x, y, zc], axis=1)
+    q = intrinsics.points_at(uu[cand], vv[cand], z[cand])
     on = np.abs(distances(q, c) - r) < tol
-    on &= np.sqrt(x * x + y * y + zc * zc) < np.linalg.norm(c)  # the camera-facing half
+    on &= distances(q, _ORIGIN) < np.linalg.norm(c)  # the camera-facing half
     grown = np.zeros_like(cand)
     grown[cand] = on
     if not grown.any():

@@ -283,11 +283,7 @@ def trim_to_sphere(
     v, u = np.nonzero(mask & np.isfinite(depth_m) & (depth_m > 0))
     if len(v) == 0:
         return mask
-    z = depth_m[v, u]
-    p = np.stack(
-        [(u - intrinsics.cx) / intrinsics.fx * z, (v - intrinsics.cy) / intrinsics.fy * z, z],
-        axis=1,
-    )
+    p = intrinsics.points_at(u, v, depth_m[v, u])
     own = distances(p, sph.center) - sph.radius < max(TRIM_DISTANCE, 4.0 * sph.rmse)
     return trim_mask(mask, np.stack([u, v], axis=1), own)
 
