@@ -177,3 +177,39 @@ def test_a_mask_that_misses_most_of_the_fruit_grows_in_two_rounds():
     finally:
         grow._GROW_ROUNDS = rounds
     assert (g.mask & full).sum() < 0.93 * full.sum()
+
+
+def test_a_fruit_hidden_behind_another_in_its_mask_is_found():
+    """One instance covers a fruit and, merged into it, the visible crescent of a second fruit
+    mostly hidden behind it (10 cm further, a third of it hidden). The separation keeps the
+    front fruit; what it leaves of the mask is separated in turn and is the second fruit."""
+    front, back = ((0.0, 0.0, 1.0), 0.04), ((0.05, 0.02, 1.1), 0.04)
+    ids, depth = render_spheres([front, back])
+    found = _run(ids, depth, ids > 0).fruits
+    assert len(found) == 2
+    f_front, f_back = sorted(found, key=lambda f: f.estimate.center[2])
+    for f, (c, r) in ((f_front, front), (f_back, back)):
+        assert np.linalg.norm(f.estimate.center - c) < 0.004
+        assert abs(f.estimate.diameter - 2 * r) < 0.004
+    assert f_back.score < f_front.score  # a leftover's score is discounted
+    assert (f_back.mask & (ids == 2)).sum() > 0.9 * (ids == 2).sum()
+    # Without the leftover pass the hidden fruit is lost.
+    assert len(_run(ids, depth, ids > 0, leftover_fraction=0.0).fruits) == 1
+
+
+def test_a_mask_grows_into_pieces_of_its_fruit_beyond_a_leaf():
+    """A stalk in front of the fruit cuts it in two and the colour mask holds only the left
+    piece: the right piece is on the fruit's sphere, so the mask grows into it although the two
+    do not touch."""
+    ids, depth = render_spheres([((0.0, 0.0, 1.1), 0.04)])
+    fruit = ids == 1
+    leaf = np.zeros_like(fruit)
+    leaf[:, 248:253] = True
+    depth[leaf & fruit] = 0.9
+    seen = fruit & ~leaf
+    left = seen & (np.arange(512)[None, :] < 248)
+    (f,) = _run(ids, depth, left).fruits
+    assert (f.mask & seen).sum() / (f.mask | seen).sum() > 0.9
+    assert abs(f.estimate.diameter - 0.08) < 0.003
+    (g,) = _run(ids, depth, left, grow_masks=False).fruits
+    assert (g.mask & seen).sum() / (g.mask | seen).sum() < 0.8

@@ -11,7 +11,6 @@ import math
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy import ndimage
 
 from pomona.camera import CameraIntrinsics
 from pomona.errors import PomonaError
@@ -41,6 +40,8 @@ def grow_masks(
     intrinsics: CameraIntrinsics,
     cfg: RGBDConfig,
     rng: np.random.Generator,
+    *,
+    occupied: np.ndarray | None = None,
 ) -> list[tuple]:
     """Give each fruit the pixels its colour missed but its depth shows.
 
@@ -49,7 +50,9 @@ def grow_masks(
     inside the projected outline of a sphere fitted to the fruit's points,
     whose depth lies on that sphere's camera-facing half (within ``cfg.grow_tolerance``, or 2.5
     robust sigmas of the fruit's points about the sphere where the depth is noisier, at most
-    15 mm), that no other fruit holds, and that connect to its mask. A mask that grew by more
+    15 mm) and that no other fruit holds, whether or not they touch its mask: a fruit seen
+    through gaps in the leaves shows in pieces, and a piece the colour missed is still on its
+    sphere. A mask that grew by more
     than a tenth grows once more about the sphere refitted on its grown points (the sphere of a
     cap the colour cut short is small).
 
@@ -58,6 +61,7 @@ def grow_masks(
             pixels of the full image, ``mask`` (h, w) bool in that window, ``points`` (N, 3)
             camera-frame metres.
         depth: (H, W) metres, registered to the image; intrinsics: of the full image.
+        occupied: (H, W) bool pixels of other fruits, which no candidate grows into.
 
     Returns:
         The candidates in the same order, grown ones with a larger window, mask and points.
@@ -76,7 +80,7 @@ def grow_masks(
         else (win, m, inst, pts)
         for (win, m, inst, pts), fit in zip(candidates, spheres, strict=True)
     ]
-    claimed = np.zeros((h, w), bool)
+    claimed = np.zeros((h, w), bool) if occupied is None else occupied.copy()
     for win, m, *_ in candidates:
         claimed[win[0] : win[1], win[2] : win[3]] |= m
     out = []
@@ -136,17 +140,12 @@ def _grow_one(win, m, c, r, tol, depth, intrinsics: CameraIntrinsics, claimed):
     q = intrinsics.points_at(uu[cand], vv[cand], z[cand])
     on = np.abs(distances(q, c) - r) < tol
     on &= distances(q, _ORIGIN) < np.linalg.norm(c)  # the camera-facing half
-    grown = np.zeros_like(cand)
-    grown[cand] = on
-    if not grown.any():
+    if not on.any():
         return None
-    lab, _ = ndimage.label(grown | full)
-    keep = np.isin(lab, np.unique(lab[full]))
-    add = keep & grown
-    if not add.any():
-        return None
+    add = np.zeros_like(cand)
+    add[cand] = on
     # q holds the candidate pixels' points in row-major order, as add[cand] does.
-    return nwin, full | add, q[add[cand]]
+    return nwin, full | add, q[on]
 
 
 def _rough_sphere(pts: np.ndarray, params, rng: np.random.Generator):

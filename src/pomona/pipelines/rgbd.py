@@ -68,6 +68,9 @@ class RGBDConfig:
         optics_eps: reachability threshold that separates clusters.
         split_min_fraction: a second cluster becomes a fruit of its own only with at least this
             share of the largest fruit cluster's points.
+        leftover_fraction: a region of an instance that none of its fruits took is tried as a
+            fruit of its own when its area at its depth is at least this share of the smallest
+            prior fruit's disc (0: never; see :func:`pomona.separate.leftovers`).
         sizing: the sizing stage's options.
         duplicate_fraction: two fruits closer than this fraction of the sum of their radii are
             one fruit seen through two instances.
@@ -92,6 +95,7 @@ class RGBDConfig:
     optics_n_neighbors: int = 8
     optics_eps: float = 0.012
     split_min_fraction: float = 0.25
+    leftover_fraction: float = 1.0
     sizing: SizingConfig = field(default_factory=SizingConfig)
     duplicate_fraction: float = 0.5
 
@@ -134,6 +138,8 @@ class FrameResult:
 
 
 _WINDOW_MARGIN_PX = 8
+# Score factor of a fruit found in the region of an instance its other fruits left.
+LEFTOVER_SCORE = 0.5
 
 
 def _view(a: np.ndarray, win: tuple[int, int, int, int]) -> np.ndarray:
@@ -154,6 +160,28 @@ def _window(mask: np.ndarray, margin: int) -> tuple[int, int, int, int]:
     x, y, bw, bh = cv2.boundingRect(np.ascontiguousarray(mask).view(np.uint8))
     h, w = mask.shape
     return max(0, y - margin), min(h, y + bh + margin), max(0, x - margin), min(w, x + bw + margin)
+
+
+def _unclaimed(
+    leftover: list[tuple],
+    taken: np.ndarray,
+    depth: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    cfg: RGBDConfig,
+) -> list[tuple]:
+    """Leftover fruits ``(window, mask, instance, pixels (N, 2) u, v in the window)`` less the
+    pixels the (H, W) bool ``taken`` holds: candidates ``(window, mask, instance, points)``,
+    those with fewer than ``cfg.min_points`` points or ``cfg.min_mask_px`` pixels left out."""
+    out = []
+    for win, m, inst, px in leftover:
+        free = m & ~_view(taken, win)
+        keep = free[px[:, 1], px[:, 0]]
+        if int(keep.sum()) < cfg.min_points or int(free.sum()) < cfg.min_mask_px:
+            continue
+        u, v = px[keep, 0], px[keep, 1]
+        pts = _camera(intrinsics, win).points_at(u, v, _view(depth, win)[v, u])
+        out.append((win, free, inst, pts))
+    return out
 
 
 def _dedupe(fruits: list[FruitDetection], fraction: float) -> list[FruitDetection]:
@@ -217,6 +245,9 @@ def process_frame(
     h, w = depth.shape
     # Each candidate: (window, mask in the window, instance, points).
     candidates = []
+    # Fruits found in what an instance's other fruits left of it (a fruit mostly hidden behind
+    # another, merged into its instance): they get the pixels those fruits do not take.
+    leftover = []
     n_no_depth = 0
     for inst in instances:
         win = _window(inst.mask, _WINDOW_MARGIN_PX)
@@ -232,11 +263,24 @@ def process_frame(
         t0 = time.perf_counter()
         parts = separate_fruits(fr, mask, cam, cfg, rng)
         t["cluster"] += time.perf_counter() - t0
-        candidates += [(win, m, inst, fr.points_cam[g]) for m, g in parts]
+        for part in parts:
+            if part.leftover:
+                less_sure = dataclasses.replace(inst, score=LEFTOVER_SCORE * inst.score)
+                leftover.append((win, part.mask, less_sure, fr.pixels[part.indices]))
+            else:
+                candidates.append((win, part.mask, inst, fr.points_cam[part.indices]))
 
     t0 = time.perf_counter()
     if cfg.grow_masks:
         candidates = grow_masks(candidates, depth, intrinsics, cfg, rng)
+    if leftover:
+        taken = np.zeros(np.shape(depth), bool)
+        for win, m, *_rest in candidates:
+            _view(taken, win)[m] = True
+        extra = _unclaimed(leftover, taken, depth, intrinsics, cfg)
+        if cfg.grow_masks and extra:
+            extra = grow_masks(extra, depth, intrinsics, cfg, rng, occupied=taken)
+        candidates += extra
     all_masks = np.zeros(np.shape(depth), np.int32)
     for k, (win, m, *_rest) in enumerate(candidates, start=1):
         view = _view(all_masks, win)
