@@ -45,8 +45,10 @@ def test_one_mask_over_two_touching_fruits_becomes_two():
     assert abs(centers[0] + 0.04) < 0.005 and abs(centers[1] - 0.04) < 0.005
     for f in res.fruits:
         assert abs(f.estimate.diameter - 0.08) < 0.004
-    # Without the sphere split the merged mask stays one fruit.
-    assert len(_run(ids, depth, ids > 0, sphere_split=False).fruits) == 1
+    # Without the sphere split the merged mask stays one fruit, unless the leftover pass finds
+    # the other one in what that fruit's trimmed mask left.
+    assert len(_run(ids, depth, ids > 0, sphere_split=False, leftover_fraction=0).fruits) == 1
+    assert len(_run(ids, depth, ids > 0, sphere_split=False).fruits) == 2
 
 
 def test_a_fruit_cut_in_two_by_a_leaf_stays_one():
@@ -191,7 +193,6 @@ def test_a_fruit_hidden_behind_another_in_its_mask_is_found():
     for f, (c, r) in ((f_front, front), (f_back, back)):
         assert np.linalg.norm(f.estimate.center - c) < 0.004
         assert abs(f.estimate.diameter - 2 * r) < 0.004
-    assert f_back.score < f_front.score  # a leftover's score is discounted
     assert (f_back.mask & (ids == 2)).sum() > 0.9 * (ids == 2).sum()
     # Without the leftover pass the hidden fruit is lost.
     assert len(_run(ids, depth, ids > 0, leftover_fraction=0.0).fruits) == 1

@@ -15,16 +15,15 @@ group of points per fruit:
 * :func:`trim_foreign` takes out of the mask the regions whose depth belongs to none of the
   groups (a neighbour behind, background the colour mask ran onto);
 * :func:`split_mask` shares the instance mask among the groups;
-* :func:`leftovers` finds the sizeable regions of the mask no group took (a fruit mostly hidden
-  behind another, merged into its instance), which are separated in turn;
-* :func:`separate_fruits` does all of it for one instance.
+* :func:`separate_fruits` does all of it for one instance;
+* :func:`leftovers` finds the sizeable regions of an instance's mask that no fruit took (a fruit
+  mostly hidden behind another, merged into its instance), to be separated in turn.
 
 ``cfg`` is the road's :class:`pomona.pipelines.rgbd.RGBDConfig`. Lengths in metres.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -46,19 +45,7 @@ MIN_SPHERE_SHARE = 0.12
 _ORIGIN = np.zeros(3)
 
 
-@dataclass(frozen=True)
-class FruitPart:
-    """One fruit behind an instance: ``mask`` (h, w) bool, its share of the instance mask;
-    ``indices`` (N,) int, its points in the instance's frustum; ``leftover``: found in what the
-    separation of the instance's other fruits left of the mask (see :func:`leftovers`)."""
-
-    mask: np.ndarray
-    indices: np.ndarray
-    leftover: bool = False
-
-
 __all__ = [
-    "FruitPart",
     "cluster_frustum",
     "join_parts",
     "leftovers",
@@ -310,8 +297,8 @@ def separate_fruits(
     camera: CameraIntrinsics,
     cfg: RGBDConfig,
     rng: np.random.Generator,
-) -> list[FruitPart]:
-    """The fruits behind one instance.
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The fruits behind one instance: ``(mask, point indices)`` each.
 
     Args:
         frustum: the instance's frustum (:func:`pomona.frustum.frustum_points`) in ``camera``.
@@ -319,44 +306,41 @@ def separate_fruits(
         camera: that image's intrinsics.
 
     Returns:
-        One :class:`FruitPart` per fruit: its share of ``mask`` and the indices of its points in
-        ``frustum``; the background seen past the mask's edge belongs to none. Then the fruits
-        found in what that left of the mask (see :func:`leftovers`), marked ``leftover``.
+        One ``(mask, indices)`` per fruit: its share of ``mask`` and the indices of its points in
+        ``frustum``; the background seen past the mask's edge belongs to none.
     """
-    parts = _separate(frustum, mask, camera, cfg, rng)
-    if not parts or cfg.leftover_fraction <= 0:
-        return parts
-    out = list(parts)
-    for region, sel in leftovers(frustum, mask, [p.mask for p in parts], camera, cfg):
-        sub = frustum.subset(sel)
-        idx = np.flatnonzero(sel)
-        out += [
-            FruitPart(p.mask, idx[p.indices], leftover=True)
-            for p in _separate(sub, region, camera, cfg, rng)
+    if should_cluster(mask, frustum.points, camera, cfg):
+        groups = cluster_frustum(frustum.points, frustum.points_cam, cfg, rng)
+    else:
+        groups = [near_points(frustum.points, cfg)]
+    if cfg.sphere_split:
+        groups = [
+            part for g in groups for part in split_by_spheres(frustum.points_cam, g, cfg, rng)
         ]
-    return out
+    mask = trim_foreign(mask, frustum, groups)
+    if len(groups) == 1:
+        return [(mask, groups[0])]
+    lab = np.full(len(frustum.points_cam), -1)
+    for k, g in enumerate(groups):
+        lab[g] = k
+    keep = lab >= 0
+    masks = split_mask(mask, frustum.pixels[keep], lab[keep])
+    return list(zip(masks, groups, strict=True))
 
 
 def leftovers(
-    frustum: Frustum,
-    mask: np.ndarray,
-    part_masks: list[np.ndarray],
-    camera: CameraIntrinsics,
-    cfg: RGBDConfig,
+    frustum: Frustum, left: np.ndarray, camera: CameraIntrinsics, cfg: RGBDConfig
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The sizeable regions of ``mask`` that none of ``part_masks`` took: ``(region (h, w) bool,
-    its points (N,) bool over the frustum)`` each.
+    """The sizeable regions of ``left``, the part of an instance's mask that none of the fruits
+    found took: ``(region (h, w) bool, its points (N,) bool over the instance's frustum)`` each.
 
     A fruit mostly hidden behind another and merged into its instance by the 2D segmenter lies
-    behind it, off its sphere: the separation leaves its pixels out of the front fruit's mask.
-    Such a region is a fruit candidate of its own when it holds at least ``cfg.min_points``
-    depth points and its area, at its median depth, is at least ``cfg.leftover_fraction`` of the
-    disc of the smallest fruit the size prior allows.
+    behind it, off its sphere: the separation and the trims of the front fruit's mask leave its
+    pixels out. Such a region is a fruit candidate of its own when it holds at least
+    ``cfg.min_points`` depth points and its area, at its median depth, is at least
+    ``cfg.leftover_fraction`` of the disc of the smallest fruit the size prior allows.
     """
-    left = mask.copy()
-    for m in part_masks:
-        left &= ~m
-    if not left.any():
+    if cfg.leftover_fraction <= 0 or not left.any():
         return []
     lab, n = ndimage.label(left, structure=np.ones((3, 3), bool))
     on = lab[frustum.pixels[:, 1], frustum.pixels[:, 0]]
@@ -372,30 +356,3 @@ def leftovers(
         if int(region.sum()) * (z / f_px) ** 2 >= least:
             out.append((region, sel))
     return out
-
-
-def _separate(
-    frustum: Frustum,
-    mask: np.ndarray,
-    camera: CameraIntrinsics,
-    cfg: RGBDConfig,
-    rng: np.random.Generator,
-) -> list[FruitPart]:
-    """:func:`separate_fruits` without the leftover regions."""
-    if should_cluster(mask, frustum.points, camera, cfg):
-        groups = cluster_frustum(frustum.points, frustum.points_cam, cfg, rng)
-    else:
-        groups = [near_points(frustum.points, cfg)]
-    if cfg.sphere_split:
-        groups = [
-            part for g in groups for part in split_by_spheres(frustum.points_cam, g, cfg, rng)
-        ]
-    mask = trim_foreign(mask, frustum, groups)
-    if len(groups) == 1:
-        return [FruitPart(mask, groups[0])]
-    lab = np.full(len(frustum.points_cam), -1)
-    for k, g in enumerate(groups):
-        lab[g] = k
-    keep = lab >= 0
-    masks = split_mask(mask, frustum.pixels[keep], lab[keep])
-    return [FruitPart(m, g) for m, g in zip(masks, groups, strict=True)]

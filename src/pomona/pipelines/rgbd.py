@@ -24,7 +24,7 @@ from pomona.errors import PomonaError
 from pomona.frustum import frustum_points
 from pomona.grow import grow_masks
 from pomona.segment2d import Instance, Segmenter, make_segmenter
-from pomona.separate import separate_fruits
+from pomona.separate import leftovers, separate_fruits
 from pomona.sizing import (
     FruitEstimate,
     SizingConfig,
@@ -138,8 +138,6 @@ class FrameResult:
 
 
 _WINDOW_MARGIN_PX = 8
-# Score factor of a fruit found in the region of an instance its other fruits left.
-LEFTOVER_SCORE = 0.5
 
 
 def _view(a: np.ndarray, win: tuple[int, int, int, int]) -> np.ndarray:
@@ -162,26 +160,30 @@ def _window(mask: np.ndarray, margin: int) -> tuple[int, int, int, int]:
     return max(0, y - margin), min(h, y + bh + margin), max(0, x - margin), min(w, x + bw + margin)
 
 
-def _unclaimed(
-    leftover: list[tuple],
-    taken: np.ndarray,
-    depth: np.ndarray,
-    intrinsics: CameraIntrinsics,
-    cfg: RGBDConfig,
-) -> list[tuple]:
-    """Leftover fruits ``(window, mask, instance, pixels (N, 2) u, v in the window)`` less the
-    pixels the (H, W) bool ``taken`` holds: candidates ``(window, mask, instance, points)``,
-    those with fewer than ``cfg.min_points`` points or ``cfg.min_mask_px`` pixels left out."""
-    out = []
-    for win, m, inst, px in leftover:
-        free = m & ~_view(taken, win)
-        keep = free[px[:, 1], px[:, 0]]
-        if int(keep.sum()) < cfg.min_points or int(free.sum()) < cfg.min_mask_px:
+def _leftover_fruits(tried, candidates, depth, intrinsics, cfg: RGBDConfig, rng) -> list[tuple]:
+    """The fruits in what the fruits found left of their instances' masks (a fruit mostly hidden
+    behind another, merged into its instance by the 2D segmenter; see
+    :func:`pomona.separate.leftovers`), grown like the others into pixels no fruit holds.
+
+    Args:
+        tried: ``(window, camera, mask, frustum, instance)`` of each instance that had depth.
+        candidates: ``(window, mask, instance, points)`` of the fruits found (grown).
+    """
+    taken = np.zeros(np.shape(depth), bool)
+    for win, m, *_rest in candidates:
+        _view(taken, win)[m] = True
+    extra = []
+    for win, cam, mask, fr, inst in tried:
+        regions = leftovers(fr, mask & ~_view(taken, win), cam, cfg)
+        if not regions:
             continue
-        u, v = px[keep, 0], px[keep, 1]
-        pts = _camera(intrinsics, win).points_at(u, v, _view(depth, win)[v, u])
-        out.append((win, free, inst, pts))
-    return out
+        for region, sel in regions:
+            sub = fr.subset(sel)
+            parts = separate_fruits(sub, region, cam, cfg, rng)
+            extra += [(win, m, inst, sub.points_cam[g]) for m, g in parts]
+    if cfg.grow_masks and extra:
+        extra = grow_masks(extra, depth, intrinsics, cfg, rng, occupied=taken)
+    return extra
 
 
 def _dedupe(fruits: list[FruitDetection], fraction: float) -> list[FruitDetection]:
@@ -245,9 +247,8 @@ def process_frame(
     h, w = depth.shape
     # Each candidate: (window, mask in the window, instance, points).
     candidates = []
-    # Fruits found in what an instance's other fruits left of it (a fruit mostly hidden behind
-    # another, merged into its instance): they get the pixels those fruits do not take.
-    leftover = []
+    # (window, camera, mask, frustum, instance) of each instance with depth, for the leftovers.
+    tried = []
     n_no_depth = 0
     for inst in instances:
         win = _window(inst.mask, _WINDOW_MARGIN_PX)
@@ -263,24 +264,13 @@ def process_frame(
         t0 = time.perf_counter()
         parts = separate_fruits(fr, mask, cam, cfg, rng)
         t["cluster"] += time.perf_counter() - t0
-        for part in parts:
-            if part.leftover:
-                less_sure = dataclasses.replace(inst, score=LEFTOVER_SCORE * inst.score)
-                leftover.append((win, part.mask, less_sure, fr.pixels[part.indices]))
-            else:
-                candidates.append((win, part.mask, inst, fr.points_cam[part.indices]))
+        candidates += [(win, m, inst, fr.points_cam[g]) for m, g in parts]
+        tried.append((win, cam, mask, fr, inst))
 
     t0 = time.perf_counter()
     if cfg.grow_masks:
         candidates = grow_masks(candidates, depth, intrinsics, cfg, rng)
-    if leftover:
-        taken = np.zeros(np.shape(depth), bool)
-        for win, m, *_rest in candidates:
-            _view(taken, win)[m] = True
-        extra = _unclaimed(leftover, taken, depth, intrinsics, cfg)
-        if cfg.grow_masks and extra:
-            extra = grow_masks(extra, depth, intrinsics, cfg, rng, occupied=taken)
-        candidates += extra
+    candidates += _leftover_fruits(tried, candidates, depth, intrinsics, cfg, rng)
     all_masks = np.zeros(np.shape(depth), np.int32)
     for k, (win, m, *_rest) in enumerate(candidates, start=1):
         view = _view(all_masks, win)
