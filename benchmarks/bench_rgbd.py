@@ -64,6 +64,8 @@ TARGETS = {"f1": 0.95, "radius_rmse_mm": 1.5, "center_mae_mm": 3.0, "split": 0.9
 class TruthMasks:
     """A segmenter that returns the true instance masks of the frame it is given."""
 
+    complete_masks = True
+
     def __init__(self) -> None:
         self.ids: np.ndarray | None = None
 

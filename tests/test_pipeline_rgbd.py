@@ -16,6 +16,8 @@ from pomona.synth.dataset import RGBDDatasetSpec, write_rgbd_dataset
 
 
 class TruthMasks:
+    complete_masks = True
+
     def __init__(self, ids):
         self.ids = ids
 

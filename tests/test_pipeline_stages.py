@@ -14,10 +14,12 @@ from spheres import CAM, render_spheres
 
 
 class Given:
-    """A segmenter that returns the masks it was given."""
+    """A segmenter that returns the masks it was given (not said to be complete)."""
 
-    def __init__(self, *masks):
+    def __init__(self, *masks, complete=None):
         self.masks = masks
+        if complete is not None:
+            self.complete_masks = complete
 
     def segment(self, color, depth_m=None):
         return [Instance.from_mask(m, 0.9) for m in self.masks]
@@ -30,10 +32,9 @@ def _color(ids):
     return c
 
 
-def _run(ids, depth, *masks, **cfg):
-    return process_frame(
-        _color(ids), depth, CAM, segmenter=Given(*masks), config=RGBDConfig(**cfg), rng=0
-    )
+def _run(ids, depth, *masks, complete=None, **cfg):
+    seg = Given(*masks, complete=complete)
+    return process_frame(_color(ids), depth, CAM, segmenter=seg, config=RGBDConfig(**cfg), rng=0)
 
 
 def test_one_mask_over_two_touching_fruits_becomes_two():
@@ -201,7 +202,7 @@ def test_a_fruit_hidden_behind_another_in_its_mask_is_found():
 def test_a_mask_grows_into_pieces_of_its_fruit_beyond_a_leaf():
     """A stalk in front of the fruit cuts it in two and the colour mask holds only the left
     piece: the right piece is on the fruit's sphere, so the mask grows into it although the two
-    do not touch."""
+    do not touch; not when the segmenter says its masks are complete."""
     ids, depth = render_spheres([((0.0, 0.0, 1.1), 0.04)])
     fruit = ids == 1
     leaf = np.zeros_like(fruit)
@@ -212,5 +213,6 @@ def test_a_mask_grows_into_pieces_of_its_fruit_beyond_a_leaf():
     (f,) = _run(ids, depth, left).fruits
     assert (f.mask & seen).sum() / (f.mask | seen).sum() > 0.9
     assert abs(f.estimate.diameter - 0.08) < 0.003
-    (g,) = _run(ids, depth, left, grow_masks=False).fruits
-    assert (g.mask & seen).sum() / (g.mask | seen).sum() < 0.8
+    for g in (_run(ids, depth, left, grow_masks=False), _run(ids, depth, left, complete=True)):
+        (f,) = g.fruits
+        assert (f.mask & seen).sum() / (f.mask | seen).sum() < 0.8

@@ -11,6 +11,7 @@ import math
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy import ndimage
 
 from pomona.camera import CameraIntrinsics
 from pomona.errors import PomonaError
@@ -42,6 +43,7 @@ def grow_masks(
     rng: np.random.Generator,
     *,
     occupied: np.ndarray | None = None,
+    detached: bool = False,
 ) -> list[tuple]:
     """Give each fruit the pixels its colour missed but its depth shows.
 
@@ -50,9 +52,10 @@ def grow_masks(
     inside the projected outline of a sphere fitted to the fruit's points,
     whose depth lies on that sphere's camera-facing half (within ``cfg.grow_tolerance``, or 2.5
     robust sigmas of the fruit's points about the sphere where the depth is noisier, at most
-    15 mm) and that no other fruit holds, whether or not they touch its mask: a fruit seen
-    through gaps in the leaves shows in pieces, and a piece the colour missed is still on its
-    sphere. A mask that grew by more
+    15 mm), that no other fruit holds, and that connect to its mask (with ``detached``, also
+    those that do not: a fruit seen through gaps in the leaves shows in pieces, and a piece the
+    colour segmenter missed is still on its sphere; given complete masks, the same rule adds
+    stray pixels around small, mostly hidden fruits, whose rough spheres are loose). A mask that grew by more
     than a tenth grows once more about the sphere refitted on its grown points (the sphere of a
     cap the colour cut short is small).
 
@@ -62,6 +65,7 @@ def grow_masks(
             camera-frame metres.
         depth: (H, W) metres, registered to the image; intrinsics: of the full image.
         occupied: (H, W) bool pixels of other fruits, which no candidate grows into.
+        detached: grow into pieces that do not touch the mask, too.
 
     Returns:
         The candidates in the same order, grown ones with a larger window, mask and points.
@@ -96,7 +100,7 @@ def grow_masks(
         spread = 1.4826 * float(np.median(np.abs(res - np.median(res))))
         tol = min(max(cfg.grow_tolerance, _NOISE_FACTOR * spread), _MAX_TOLERANCE)
         for _round in range(_GROW_ROUNDS):
-            grown = _grow_one(win, m, c, r, tol, depth, intrinsics, claimed)
+            grown = _grow_one(win, m, c, r, tol, depth, intrinsics, claimed, detached)
             if grown is None:
                 break
             area = int(m.sum())
@@ -116,7 +120,7 @@ def grow_masks(
     return out
 
 
-def _grow_one(win, m, c, r, tol, depth, intrinsics: CameraIntrinsics, claimed):
+def _grow_one(win, m, c, r, tol, depth, intrinsics: CameraIntrinsics, claimed, detached):
     """One growth of the window ``win`` (y0, y1, x0, x1) mask ``m`` about the sphere (``c`` (3,),
     ``r``, metres): ``(new window, new mask, the added pixels' points (K, 3))``, or None when
     nothing is added (see :func:`grow_masks`)."""
@@ -140,12 +144,15 @@ def _grow_one(win, m, c, r, tol, depth, intrinsics: CameraIntrinsics, claimed):
     q = intrinsics.points_at(uu[cand], vv[cand], z[cand])
     on = np.abs(distances(q, c) - r) < tol
     on &= distances(q, _ORIGIN) < np.linalg.norm(c)  # the camera-facing half
-    if not on.any():
-        return None
     add = np.zeros_like(cand)
     add[cand] = on
+    if not detached:
+        lab, _ = ndimage.label(add | full)
+        add &= np.isin(lab, np.unique(lab[full]))
+    if not add.any():
+        return None
     # q holds the candidate pixels' points in row-major order, as add[cand] does.
-    return nwin, full | add, q[on]
+    return nwin, full | add, q[add[cand]]
 
 
 def _rough_sphere(pts: np.ndarray, params, rng: np.random.Generator):

@@ -23,7 +23,7 @@ from pomona.camera import CameraIntrinsics
 from pomona.errors import PomonaError
 from pomona.frustum import frustum_points
 from pomona.grow import grow_masks
-from pomona.segment2d import Instance, Segmenter, make_segmenter
+from pomona.segment2d import Instance, Segmenter, make_segmenter, masks_complete
 from pomona.separate import leftovers, separate_fruits
 from pomona.sizing import (
     FruitEstimate,
@@ -58,7 +58,8 @@ class RGBDConfig:
             no wider than ``split_min_extent`` are one fruit cut apart by an occluder.
         grow_masks, grow_tolerance: give each fruit the pixels inside its fitted sphere's outline
             whose depth lies within ``grow_tolerance`` (metres) of its front (see
-            :func:`pomona.grow.grow_masks`).
+            :func:`pomona.grow.grow_masks`); pieces that do not touch the mask too, unless the
+            segmenter says its masks are complete (:func:`pomona.segment2d.masks_complete`).
         sphere_split: a cluster wider than ``split_min_extent`` is searched for several spheres
             (touching fruits whose surfaces meet without a gap OPTICS could see).
         split_solidity, split_min_extent: masks wider than ``split_min_extent`` (metres, the
@@ -160,7 +161,9 @@ def _window(mask: np.ndarray, margin: int) -> tuple[int, int, int, int]:
     return max(0, y - margin), min(h, y + bh + margin), max(0, x - margin), min(w, x + bw + margin)
 
 
-def _leftover_fruits(tried, candidates, depth, intrinsics, cfg: RGBDConfig, rng) -> list[tuple]:
+def _leftover_fruits(
+    tried, candidates, depth, intrinsics, cfg: RGBDConfig, rng, detached: bool
+) -> list[tuple]:
     """The fruits in what the fruits found left of their instances' masks (a fruit mostly hidden
     behind another, merged into its instance by the 2D segmenter; see
     :func:`pomona.separate.leftovers`), grown like the others into pixels no fruit holds.
@@ -182,7 +185,7 @@ def _leftover_fruits(tried, candidates, depth, intrinsics, cfg: RGBDConfig, rng)
             parts = separate_fruits(sub, region, cam, cfg, rng)
             extra += [(win, m, inst, sub.points_cam[g]) for m, g in parts]
     if cfg.grow_masks and extra:
-        extra = grow_masks(extra, depth, intrinsics, cfg, rng, occupied=taken)
+        extra = grow_masks(extra, depth, intrinsics, cfg, rng, occupied=taken, detached=detached)
     return extra
 
 
@@ -268,9 +271,10 @@ def process_frame(
         tried.append((win, cam, mask, fr, inst))
 
     t0 = time.perf_counter()
+    detached = not masks_complete(seg)
     if cfg.grow_masks:
-        candidates = grow_masks(candidates, depth, intrinsics, cfg, rng)
-    candidates += _leftover_fruits(tried, candidates, depth, intrinsics, cfg, rng)
+        candidates = grow_masks(candidates, depth, intrinsics, cfg, rng, detached=detached)
+    candidates += _leftover_fruits(tried, candidates, depth, intrinsics, cfg, rng, detached)
     all_masks = np.zeros(np.shape(depth), np.int32)
     for k, (win, m, *_rest) in enumerate(candidates, start=1):
         view = _view(all_masks, win)

@@ -6,6 +6,7 @@ from pomona.segment2d.base import (
     available_segmenters,
     check_inputs,
     make_segmenter,
+    masks_complete,
     register_segmenter,
 )
 from pomona.segment2d.color import ColorSegmenter, ColorSegmenterConfig, fruit_chromaticity
@@ -19,5 +20,6 @@ __all__ = [
     "check_inputs",
     "fruit_chromaticity",
     "make_segmenter",
+    "masks_complete",
     "register_segmenter",
 ]

@@ -20,6 +20,7 @@ __all__ = [
     "available_segmenters",
     "check_inputs",
     "make_segmenter",
+    "masks_complete",
     "register_segmenter",
 ]
 
@@ -80,7 +81,14 @@ class Instance:
 
 @runtime_checkable
 class Segmenter(Protocol):
-    """Finds fruit instances in one image."""
+    """Finds fruit instances in one image.
+
+    A segmenter may also say, with a bool attribute ``complete_masks``, whether its masks cover
+    all of each fruit's visible pixels (a learned segmenter's, true masks). The RGB-D road takes
+    a missing attribute for False: a colour segmenter's masks stop where the colour does, and
+    the road then lets them grow into pieces of their fruit beyond a leaf (see
+    :func:`masks_complete`).
+    """
 
     def segment(self, color: np.ndarray, depth_m: np.ndarray | None = None) -> list[Instance]:
         """Segment one image.
@@ -94,6 +102,12 @@ class Segmenter(Protocol):
             The instances found, by descending score.
         """
         ...
+
+
+def masks_complete(segmenter: object) -> bool:
+    """Whether ``segmenter`` says its masks cover each fruit's whole visible area (its
+    ``complete_masks`` attribute; False when it has none)."""
+    return bool(getattr(segmenter, "complete_masks", False))
 
 
 def check_inputs(color, depth_m=None) -> tuple[np.ndarray, np.ndarray | None]:

@@ -202,11 +202,16 @@ def _disk(radius: int) -> np.ndarray:
 class ColorSegmenter:
     """Fruit instances from colour (and depth, when given); see the module docstring for the method.
 
+    Its masks stop where the fruit colour does (a pale flank, a piece beyond a leaf), so
+    ``complete_masks`` is False.
+
     Args:
         config: options; ``None`` for the defaults.
         rng: seeds K-means' subsample and initialisation (a Generator, a seed or None).
         **overrides: fields of :class:`ColorSegmenterConfig` replacing those of ``config``.
     """
+
+    complete_masks = False
 
     def __init__(
         self, config: ColorSegmenterConfig | None = None, rng: RngLike = 0, **overrides
