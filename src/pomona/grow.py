@@ -22,7 +22,7 @@ from pomona.sizing import trim_to_sphere
 if TYPE_CHECKING:
     from pomona.pipelines.rgbd import RGBDConfig
 
-__all__ = ["grow_masks"]
+__all__ = ["ab_channels", "grow_masks"]
 
 # The growth tolerance is at least this many robust sigmas of the fruit's points about its
 # sphere, and at most _MAX_TOLERANCE metres.
@@ -43,7 +43,7 @@ def grow_masks(
     rng: np.random.Generator,
     *,
     occupied: np.ndarray | None = None,
-    detached: bool = False,
+    chroma: np.ndarray | None = None,
 ) -> list[tuple]:
     """Give each fruit the pixels its colour missed but its depth shows.
 
@@ -52,10 +52,12 @@ def grow_masks(
     inside the projected outline of a sphere fitted to the fruit's points,
     whose depth lies on that sphere's camera-facing half (within ``cfg.grow_tolerance``, or 2.5
     robust sigmas of the fruit's points about the sphere where the depth is noisier, at most
-    15 mm), that no other fruit holds, and that connect to its mask (with ``detached``, also
-    those that do not: a fruit seen through gaps in the leaves shows in pieces, and a piece the
-    colour segmenter missed is still on its sphere; given complete masks, the same rule adds
-    stray pixels around small, mostly hidden fruits, whose rough spheres are loose). A mask that grew by more
+    15 mm), that no other fruit holds, and that connect to its mask. With ``chroma``, also the
+    pieces that do not connect to it but whose mean colour is nearer the mask's than that of the
+    rest of the outline: a fruit seen through gaps in the leaves shows in pieces, and a piece the
+    colour segmenter missed is still on its sphere. (Given complete masks, the depth rule alone
+    adds stray pixels around small, mostly hidden fruits, whose rough spheres are loose, and
+    background around masks of two fruits the separation did not split.) A mask that grew by more
     than a tenth grows once more about the sphere refitted on its grown points (the sphere of a
     cap the colour cut short is small).
 
@@ -65,7 +67,8 @@ def grow_masks(
             camera-frame metres.
         depth: (H, W) metres, registered to the image; intrinsics: of the full image.
         occupied: (H, W) bool pixels of other fruits, which no candidate grows into.
-        detached: grow into pieces that do not touch the mask, too.
+        chroma: (H, W, 2) float a*, b* (CIE L*a*b*) of the image (:func:`ab_channels`), to grow
+            into pieces that do not touch the mask, too.
 
     Returns:
         The candidates in the same order, grown ones with a larger window, mask and points.
@@ -100,7 +103,7 @@ def grow_masks(
         spread = 1.4826 * float(np.median(np.abs(res - np.median(res))))
         tol = min(max(cfg.grow_tolerance, _NOISE_FACTOR * spread), _MAX_TOLERANCE)
         for _round in range(_GROW_ROUNDS):
-            grown = _grow_one(win, m, c, r, tol, depth, intrinsics, claimed, detached)
+            grown = _grow_one(win, m, c, r, tol, depth, intrinsics, claimed, chroma)
             if grown is None:
                 break
             area = int(m.sum())
@@ -120,7 +123,7 @@ def grow_masks(
     return out
 
 
-def _grow_one(win, m, c, r, tol, depth, intrinsics: CameraIntrinsics, claimed, detached):
+def _grow_one(win, m, c, r, tol, depth, intrinsics: CameraIntrinsics, claimed, chroma):
     """One growth of the window ``win`` (y0, y1, x0, x1) mask ``m`` about the sphere (``c`` (3,),
     ``r``, metres): ``(new window, new mask, the added pixels' points (K, 3))``, or None when
     nothing is added (see :func:`grow_masks`)."""
@@ -146,13 +149,52 @@ def _grow_one(win, m, c, r, tol, depth, intrinsics: CameraIntrinsics, claimed, d
     on &= distances(q, _ORIGIN) < np.linalg.norm(c)  # the camera-facing half
     add = np.zeros_like(cand)
     add[cand] = on
-    if not detached:
-        lab, _ = ndimage.label(add | full)
-        add &= np.isin(lab, np.unique(lab[full]))
+    lab, n = ndimage.label(add | full)
+    keep = np.zeros(n + 1, bool)
+    keep[np.unique(lab[full])] = True
+    if chroma is not None:
+        rest = inside & ~full & ~add & ~_view(claimed, nwin)
+        keep |= _looks_like(lab, n, _view(chroma, nwin), full, rest)
+    keep[0] = False
+    add &= keep[lab]
     if not add.any():
         return None
     # q holds the candidate pixels' points in row-major order, as add[cand] does.
     return nwin, full | add, q[add[cand]]
+
+
+def _looks_like(lab, n, ab, full, rest) -> np.ndarray:
+    """(n + 1,) bool: which of the ``n`` labelled pieces (``lab`` (h, w) int, 0 = none) have a
+    mean colour (``ab`` (h, w, 2) a*, b*) nearer the mean of ``full`` than that of ``rest`` ((h,
+    w) bool masks); all False when ``rest`` has under 10 pixels."""
+    out = np.zeros(n + 1, bool)
+    if int(rest.sum()) < 10:
+        return out
+    flat = lab.ravel()
+    count = np.maximum(np.bincount(flat, minlength=n + 1), 1)
+    mean = (
+        np.stack(
+            [np.bincount(flat, weights=ab[..., k].ravel(), minlength=n + 1) for k in (0, 1)], axis=1
+        )
+        / count[:, None]
+    )
+    to_fruit = np.linalg.norm(mean - ab[full].mean(axis=0), axis=1)
+    to_rest = np.linalg.norm(mean - ab[rest].mean(axis=0), axis=1)
+    return to_fruit < to_rest
+
+
+def ab_channels(color: np.ndarray) -> np.ndarray:
+    """(H, W, 2) float32 a*, b* (CIE L*a*b*, OpenCV's 8-bit scale) of an (H, W, 3) uint8 RGB
+    image."""
+    import cv2
+
+    lab = cv2.cvtColor(np.ascontiguousarray(color, dtype=np.uint8), cv2.COLOR_RGB2Lab)
+    return lab[..., 1:].astype(np.float32)
+
+
+def _view(a: np.ndarray, win) -> np.ndarray:
+    """The (y0, y1, x0, x1) window ``win`` of ``a`` (a view)."""
+    return a[win[0] : win[1], win[2] : win[3]]
 
 
 def _rough_sphere(pts: np.ndarray, params, rng: np.random.Generator):

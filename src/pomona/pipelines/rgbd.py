@@ -4,8 +4,10 @@ Per frame: 2D instances (:mod:`pomona.segment2d`) -> the frustum of 3D points be
 (:mod:`pomona.frustum`) -> the points of each fruit in it, touching fruits split and the background
 seen through the mask's edge dropped (:mod:`pomona.separate`: manifold OPTICS, sphere splits) ->
 masks grown where the depth shows more of the fruit than the colour did (:mod:`pomona.grow`) ->
-outline + depth + sphere sizing (:mod:`pomona.sizing`) -> duplicates removed, sizes combined with
-the frame's size distribution. This module composes those stages.
+what those fruits left of each instance's mask separated in turn (a fruit mostly hidden behind
+another, merged into its instance: :func:`pomona.separate.leftovers`) -> outline + depth + sphere
+sizing (:mod:`pomona.sizing`) -> duplicates removed, sizes combined with the frame's size
+distribution. This module composes those stages.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from pomona._rng import RngLike, as_rng
 from pomona.camera import CameraIntrinsics
 from pomona.errors import PomonaError
 from pomona.frustum import frustum_points
-from pomona.grow import grow_masks
+from pomona.grow import ab_channels, grow_masks
 from pomona.segment2d import Instance, Segmenter, make_segmenter, masks_complete
 from pomona.separate import leftovers, separate_fruits
 from pomona.sizing import (
@@ -58,8 +60,9 @@ class RGBDConfig:
             no wider than ``split_min_extent`` are one fruit cut apart by an occluder.
         grow_masks, grow_tolerance: give each fruit the pixels inside its fitted sphere's outline
             whose depth lies within ``grow_tolerance`` (metres) of its front (see
-            :func:`pomona.grow.grow_masks`); pieces that do not touch the mask too, unless the
-            segmenter says its masks are complete (:func:`pomona.segment2d.masks_complete`).
+            :func:`pomona.grow.grow_masks`); pieces that do not touch the mask and look like the
+            fruit too, unless the segmenter says its masks are complete
+            (:func:`pomona.segment2d.masks_complete`).
         sphere_split: a cluster wider than ``split_min_extent`` is searched for several spheres
             (touching fruits whose surfaces meet without a gap OPTICS could see).
         split_solidity, split_min_extent: masks wider than ``split_min_extent`` (metres, the
@@ -162,7 +165,7 @@ def _window(mask: np.ndarray, margin: int) -> tuple[int, int, int, int]:
 
 
 def _leftover_fruits(
-    tried, candidates, depth, intrinsics, cfg: RGBDConfig, rng, detached: bool
+    tried, candidates, depth, intrinsics, cfg: RGBDConfig, rng, chroma: np.ndarray | None
 ) -> list[tuple]:
     """The fruits in what the fruits found left of their instances' masks (a fruit mostly hidden
     behind another, merged into its instance by the 2D segmenter; see
@@ -185,7 +188,7 @@ def _leftover_fruits(
             parts = separate_fruits(sub, region, cam, cfg, rng)
             extra += [(win, m, inst, sub.points_cam[g]) for m, g in parts]
     if cfg.grow_masks and extra:
-        extra = grow_masks(extra, depth, intrinsics, cfg, rng, occupied=taken, detached=detached)
+        extra = grow_masks(extra, depth, intrinsics, cfg, rng, occupied=taken, chroma=chroma)
     return extra
 
 
@@ -271,10 +274,12 @@ def process_frame(
         tried.append((win, cam, mask, fr, inst))
 
     t0 = time.perf_counter()
-    detached = not masks_complete(seg)
+    # Masks that may stop short of their fruit's pieces beyond a leaf grow into those that look
+    # like the fruit.
+    chroma = None if masks_complete(seg) else ab_channels(color)
     if cfg.grow_masks:
-        candidates = grow_masks(candidates, depth, intrinsics, cfg, rng, detached=detached)
-    candidates += _leftover_fruits(tried, candidates, depth, intrinsics, cfg, rng, detached)
+        candidates = grow_masks(candidates, depth, intrinsics, cfg, rng, chroma=chroma)
+    candidates += _leftover_fruits(tried, candidates, depth, intrinsics, cfg, rng, chroma)
     all_masks = np.zeros(np.shape(depth), np.int32)
     for k, (win, m, *_rest) in enumerate(candidates, start=1):
         view = _view(all_masks, win)
