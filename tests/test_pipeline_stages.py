@@ -216,3 +216,31 @@ def test_a_mask_grows_into_pieces_of_its_fruit_beyond_a_leaf():
     for g in (_run(ids, depth, left, grow_masks=False), _run(ids, depth, left, complete=True)):
         (f,) = g.fruits
         assert (f.mask & seen).sum() / (f.mask | seen).sum() < 0.8
+
+
+def test_a_fruit_seen_through_two_instances_keeps_the_better_measurement():
+    """Two detections of one fruit (centres 1 cm apart) are one fruit: the estimate of the better
+    measured one (a mask that merged two fruits is sized poorly), the union of the masks, the
+    higher score. A fruit a diameter away stays apart."""
+    from pomona.pipelines.rgbd import FruitDetection, _dedupe
+    from pomona.sizing import FruitEstimate
+
+    def det(x, diameter, std, score, cols):
+        mask = np.zeros((40, 60), bool)
+        mask[10:20, cols] = True
+        conf = float(np.exp(-(std / diameter) / 0.1))
+        est = FruitEstimate(
+            np.array([x, 0.0, 1.0]), diameter, std, np.full(3, std), 1.0, conf, "sphere", 50
+        )
+        return FruitDetection(mask, np.zeros(4), score, "apple", est, np.zeros((50, 3)))
+
+    merged = det(0.0, 0.11, 0.012, 0.9, slice(0, 20))  # a blob of two fruits, loud std
+    good = det(0.01, 0.075, 0.002, 0.6, slice(10, 25))
+    other = det(0.08, 0.075, 0.002, 0.5, slice(40, 55))
+    out = _dedupe([merged, good, other], 0.5)
+    assert len(out) == 2
+    one = min(out, key=lambda f: f.estimate.center[0])
+    assert one.estimate is good.estimate
+    assert one.score == 0.9
+    assert np.array_equal(one.mask, merged.mask | good.mask)
+    assert np.array_equal(one.box_xyxy, [0, 10, 25, 20])

@@ -193,9 +193,11 @@ def _leftover_fruits(
 
 
 def _dedupe(fruits: list[FruitDetection], fraction: float) -> list[FruitDetection]:
-    """Keep the better of any two fruits whose centres are too close to be two fruits."""
+    """One fruit of any two whose centres are too close to be two fruits: the better measured
+    one's estimate (the higher confidence: a mask that merged two fruits is sized poorly), both
+    masks, the higher score."""
     kept: list[FruitDetection] = []
-    for f in sorted(fruits, key=lambda f: -f.score):
+    for f in sorted(fruits, key=lambda f: -f.estimate.confidence):
         dup = None
         for i, k in enumerate(kept):
             d = f.estimate.center - k.estimate.center
@@ -208,13 +210,11 @@ def _dedupe(fruits: list[FruitDetection], fraction: float) -> list[FruitDetectio
         else:
             k = kept[dup]
             union = k.mask | f.mask
-            kept[dup] = FruitDetection(
-                union,
-                Instance.from_mask(union, k.score).box_xyxy,
-                k.score,
-                k.label,
-                k.estimate,
-                k.points,
+            kept[dup] = dataclasses.replace(
+                k,
+                mask=union,
+                box_xyxy=Instance.from_mask(union, k.score).box_xyxy,
+                score=max(k.score, f.score),
             )
     return kept
 
