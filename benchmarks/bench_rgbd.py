@@ -20,7 +20,9 @@ compared with scikit-learn's ``OPTICS(metric="precomputed")`` on the same geodes
 the frustums the road clusters (see ``bench_cluster.py`` for 1,000-5,000-point frustums). Peak
 memory: tracemalloc over one 1920x1080 frame.
 
-Run: .venv/bin/python benchmarks/bench_rgbd.py [--quick]
+Run: .venv/bin/python benchmarks/bench_rgbd.py [--quick] [--seed-offset 500]
+
+``--seed-offset 500`` is the held-out set of RESULTS.md: the same kinds of scenes, other trees.
 """
 
 from __future__ import annotations
@@ -74,14 +76,14 @@ class TruthMasks:
         return [Instance.from_mask(ids == k, 1.0) for k in np.unique(ids) if k > 0]
 
 
-def make_sets(root: Path, quick: bool) -> list[tuple[str, Path]]:
+def make_sets(root: Path, quick: bool, seed_offset: int = 0) -> list[tuple[str, Path]]:
     out = []
     for name, sensor, res, species, cultivars, light, seed, frames in SETS:
         d = root / name
         spec = RGBDDatasetSpec(
             frames=2 if quick else frames,
             sensor=sensor,
-            seed=seed,
+            seed=seed + seed_offset,
             species=species,
             cultivars=cultivars,
             lighting=light,
@@ -235,13 +237,20 @@ def hd_frame(root: Path) -> Path:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="2 frames per set (a smoke run)")
+    ap.add_argument(
+        "--seed-offset",
+        type=int,
+        default=0,
+        help="add this to every set's seed: other trees and views of the same kind, to check "
+        "that a change does not hang on the benchmark's scenes (RESULTS.md: 500)",
+    )
     args = ap.parse_args()
     t_start = time.perf_counter()
     config = road.RGBDConfig()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         t0 = time.perf_counter()
-        sets = make_sets(root, args.quick)
+        sets = make_sets(root, args.quick, args.seed_offset)
         print(f"generated {len(sets)} sets in {time.perf_counter() - t0:.0f} s")
         # Warm up imports and caches so that the first frame's time is not an outlier.
         names = list(read_rgbd_sequence(sets[0][1]))
