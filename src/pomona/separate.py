@@ -90,30 +90,41 @@ def trim_mask(
     """``mask`` (h, w) bool less the regions of pixels whose depth is not the fruit's.
 
     ``pixels`` (N, 2) are (u, v) of the mask's pixels with depth and ``own`` (N,) bool says
-    which of them lie on the fruit. A connected region of the others is dropped when it is
-    sizeable (at least ``min_share`` of the mask, 12 pixels) and reaches more than ``edge_px``
-    pixels inside the mask: a thin ring at the mask's edge is the fruit's own limb, where depth
-    sensors mix fruit and background, and stays. Nothing is dropped if that would leave under
-    half of the mask.
+    which of them lie on the fruit. A connected region (8-connected) of the others is dropped
+    when it is sizeable (at least ``min_share`` of the mask, 12 pixels) and reaches more than
+    ``edge_px`` pixels inside the mask (into the mask eroded ``edge_px`` times by the 3x3 cross,
+    outside the image counting as outside the mask): a thin ring at the mask's edge is the
+    fruit's own limb, where depth sensors mix fruit and background, and stays. Nothing is dropped
+    if that would leave under half of the mask.
     """
+    import cv2
+
     if own.all():
         return mask
-    foreign = np.zeros(mask.shape, bool)
+    foreign = np.zeros(mask.shape, np.uint8)
     px = pixels[~own]
-    foreign[px[:, 1], px[:, 0]] = True
-    foreign &= mask
-    lab, n = ndimage.label(foreign, structure=np.ones((3, 3), bool))
-    if n == 0:
+    foreign[px[:, 1], px[:, 0]] = 1
+    mask8 = mask.astype(np.uint8)
+    foreign &= mask8
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(foreign, connectivity=8)
+    if n == 1:
         return mask
-    inner = ndimage.binary_erosion(mask, iterations=edge_px)
-    idx = np.arange(1, n + 1)
-    sizes = ndimage.sum_labels(foreign, lab, idx)
-    reach = ndimage.maximum(inner, lab, idx)
-    area = int(mask.sum())
-    drop = idx[(sizes >= max(12, min_share * area)) & (reach > 0)]
-    if drop.size == 0:
+    if edge_px >= 1:
+        # scipy.ndimage.binary_erosion's cross, border 0 (the same pixels, many times faster).
+        cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+        inner = cv2.erode(
+            mask8, cross, iterations=edge_px, borderType=cv2.BORDER_CONSTANT, borderValue=0
+        )
+    else:  # eroded until it no longer changes
+        inner = ndimage.binary_erosion(mask, iterations=edge_px).view(np.uint8)
+    reach = np.zeros(n, bool)
+    reach[lab[inner.view(bool)]] = True  # label 0 (not foreign) is never dropped below
+    area = int(np.count_nonzero(mask))
+    drop = reach & (stats[:, cv2.CC_STAT_AREA] >= max(12, min_share * area))
+    drop[0] = False
+    if not drop.any():
         return mask
-    out = mask & ~np.isin(lab, drop)
+    out = mask & ~drop[lab]
     return out if out.sum() >= 0.5 * area else mask
 
 
