@@ -20,9 +20,11 @@ compared with scikit-learn's ``OPTICS(metric="precomputed")`` on the same geodes
 the frustums the road clusters (see ``bench_cluster.py`` for 1,000-5,000-point frustums). Peak
 memory: tracemalloc over one 1920x1080 frame.
 
-Run: .venv/bin/python benchmarks/bench_rgbd.py [--quick] [--seed-offset 500]
+Run: .venv/bin/python benchmarks/bench_rgbd.py [--quick] [--seed-offset 500] [--repeats 3]
 
 ``--seed-offset 500`` is the held-out set of RESULTS.md: the same kinds of scenes, other trees.
+``--repeats 3`` reruns the colour road with other random streams: the radius RMSE moves by about
+0.1 mm between streams, so smaller differences between two versions are chance.
 """
 
 from __future__ import annotations
@@ -94,10 +96,16 @@ def make_sets(root: Path, quick: bool, seed_offset: int = 0) -> list[tuple[str, 
     return out
 
 
-def run_set(folder: Path, segmenter: str, config: road.RGBDConfig, z_out: list | None = None):
+def run_set(
+    folder: Path,
+    segmenter: str,
+    config: road.RGBDConfig,
+    z_out: list | None = None,
+    rng_offset: int = 0,
+):
     """(predictions, truths, per-frame timings, frustums clustered) of one set; with ``z_out``,
     appends (diameter error) / (stated std) of each fruit whose mask matches a truth (IoU >=
-    0.5 with the truth most of its pixels show)."""
+    0.5 with the truth most of its pixels show). Frame ``i`` runs with ``rng=i + rng_offset``."""
     names, truths, _ = read_truth(folder / "truth.json")
     preds, times, clustered = [], [], []
     oracle = TruthMasks()
@@ -108,7 +116,7 @@ def run_set(folder: Path, segmenter: str, config: road.RGBDConfig, z_out: list |
             oracle.ids = cv2.imread(str(folder / "instances" / f"{ref.name}.png"), -1)
             seg = oracle
         res = road.process_frame(
-            fr.color, fr.depth_m, fr.intrinsics, config=config, segmenter=seg, rng=i
+            fr.color, fr.depth_m, fr.intrinsics, config=config, segmenter=seg, rng=i + rng_offset
         )
         times.append(res.timings)
         shape = fr.depth_m.shape
@@ -205,6 +213,29 @@ def _relabel_small(ours: np.ndarray, theirs: np.ndarray) -> np.ndarray:
     return out
 
 
+def rng_spread(sets, config, repeats: int, first) -> str:
+    """The colour road's ALL row again with other random streams (RANSAC samples, OPTICS
+    subsets: ``rng_offset`` 1000, 2000, ...): how much of a difference between two runs is
+    chance. ``first`` is the row of the benchmark's own stream."""
+    rows = [first.overall]
+    for k in range(1, repeats):
+        allp, allt = [], []
+        for _name, folder in sets:
+            p, t, _times, _cl = run_set(folder, "color", config, rng_offset=1000 * k)
+            allp += p
+            allt += t
+        m = evaluate_fruits(allp, allt)
+        print(f"{'ALL, rng +' + str(1000 * k):<19} {'color':<9} {fmt(m)}")
+        rows.append(m.overall)
+    keys = ("f1", "radius_rmse_mm", "center_mae_mm")
+    arr = np.array([[getattr(g, k) for k in keys] for g in rows])
+    mean, sd = arr.mean(axis=0), arr.std(axis=0, ddof=1)
+    return (
+        f"colour road over {repeats} random streams: F1 {mean[0]:.3f} (sd {sd[0]:.3f}), radius "
+        f"RMSE {mean[1]:.2f} mm (sd {sd[1]:.2f}), centre MAE {mean[2]:.2f} mm (sd {sd[2]:.2f})"
+    )
+
+
 def timing_row(times: list[dict]) -> dict:
     keys = ("segment", "frustum", "cluster", "fit")
     arr = {k: np.array([t[k] for t in times]) * 1000 for k in keys}
@@ -243,6 +274,13 @@ def main() -> None:
         default=0,
         help="add this to every set's seed: other trees and views of the same kind, to check "
         "that a change does not hang on the benchmark's scenes (RESULTS.md: 500)",
+    )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="run the colour road this many times with other random streams and print the "
+        "spread of its ALL row (RESULTS.md: 3)",
     )
     args = ap.parse_args()
     t_start = time.perf_counter()
@@ -294,6 +332,9 @@ def main() -> None:
             m = evaluate_fruits(allp, allt)
             results[seg] = m
             print(f"{'ALL':<19} {seg:<9} {fmt(m)}")
+        if args.repeats > 1:
+            print()
+            print(rng_spread(sets, config, args.repeats, results["color"]))
         print()
         print("By occlusion class (all sets):")
         print(
