@@ -36,8 +36,6 @@ _EDGE_NOISE_PX = 0.5
 # (pixels) inside the true outline of a region rasterised at pixel centres (measured on discs of
 # 5-60 px radius; see tests/test_silhouette.py).
 CONTOUR_BIAS_PX = 0.45
-_STEPS012 = np.arange(3)
-_SQUARE3 = np.ones((3, 3), np.uint8)
 
 
 @dataclass(frozen=True)
@@ -89,20 +87,6 @@ def _dist2(xy: np.ndarray, c: np.ndarray) -> np.ndarray:
     return np.sqrt(dx * dx + dy * dy)
 
 
-def _median(x: np.ndarray) -> float:
-    """``float(np.median(x))`` of a non-empty (M,) float array, bit for bit (NaN if any value
-    is), without its wrappers: the same partition, and the same mean of the middle values."""
-    n = len(x)
-    h = n // 2
-    part = np.partition(x, [h - 1, h, -1] if n % 2 == 0 else [h, -1])
-    last = float(part[-1])
-    if last != last:  # NaN sorts last
-        return last
-    if n % 2:
-        return (0.0 + float(part[h])) / 1.0  # np.mean's sum starts at 0.0 (+0.0 for -0.0)
-    return (0.0 + (float(part[h - 1]) + float(part[h]))) / 2.0
-
-
 def _least_squares(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """argmin |a x - b| for a tall (M, 3) ``a``: the normal equations (cheap), or an SVD where
     they are singular."""
@@ -142,8 +126,7 @@ def _circle_lsq(xy: np.ndarray) -> tuple[np.ndarray, float, float, float]:
     for _ in range(3):
         dx, dy = x - c[0], y - c[1]
         dist = np.sqrt(dx * dx + dy * dy)
-        if not dist.all():
-            dist[dist == 0] = 1e-12
+        dist[dist == 0] = 1e-12
         jac = _circle_jacobian(dx, dy, dist)
         res = dist - r
         step = _least_squares(jac, -res)
@@ -180,9 +163,11 @@ def _limb_points(xy: np.ndarray, f_px: float, r_max: float, tol_px: float = 1.0)
     fruit lies outside its limb; edges misread as free lie inside it). Deterministic."""
     m = len(xy)
     starts = np.arange(0, m, max(1, m // 40))
-    # (3 * S, 3) triplets (s, s + k, s + 2 k) mod m for the three spacings k, spacing-major.
-    ks = np.array([max(1, int(m * frac)) for frac in (1 / 6, 1 / 4, 1 / 3)])
-    trip = ((starts[None, :, None] + (ks[:, None] * _STEPS012)[:, None, :]) % m).reshape(-1, 3)
+    cand = []
+    for frac in (1 / 6, 1 / 4, 1 / 3):
+        k = max(1, int(m * frac))
+        cand.append(np.stack([starts, (starts + k) % m, (starts + 2 * k) % m], axis=1))
+    trip = np.concatenate(cand)
     ctr, rad = _circle_through(xy[trip])
     ok = np.isfinite(rad) & (rad < r_max)
     if not ok.any():
@@ -190,16 +175,8 @@ def _limb_points(xy: np.ndarray, f_px: float, r_max: float, tol_px: float = 1.0)
     ctr, rad = ctr[ok], rad[ok]
     dx = xy[None, :, 0] - ctr[:, 0:1]  # (K, M)
     dy = xy[None, :, 1] - ctr[:, 1:2]
-    # In place (the same operations, without (K, M) temporaries).
-    np.multiply(dx, dx, out=dx)
-    np.multiply(dy, dy, out=dy)
-    res = np.add(dx, dy, out=dx)
-    np.sqrt(res, out=res)
-    np.subtract(res, rad[:, None], out=res)
-    np.multiply(res, f_px, out=res)
-    score = np.count_nonzero(np.abs(res, out=dy) < tol_px, axis=1) - 2 * np.count_nonzero(
-        res > 2 * tol_px, axis=1
-    )
+    res = (np.sqrt(dx * dx + dy * dy) - rad[:, None]) * f_px
+    score = (np.abs(res) < tol_px).sum(1) - 2 * (res > 2 * tol_px).sum(1)
     best = int(np.argmax(score))
     return res[best] > -2 * tol_px
 
@@ -211,49 +188,42 @@ def _robust_lm(fun, jac, x0: np.ndarray, *, n_data: int, f_scale: float, max_ite
     ``scipy.optimize.least_squares`` here. Returns the solution, or None if it is not finite."""
 
     def cost(r):
-        """(cost, (n_data,) ``sqrt(1 + (r / f_scale)^2)``, which the weights reuse)."""
         d = r[:n_data] / f_scale
-        q = np.sqrt(1 + d * d)
-        pri = 0.0  # np.sum of the few prior terms' squares, in its order
-        for p in r[n_data:].tolist():
-            pri = pri + p * p
-        return float(2 * f_scale**2 * (q - 1).sum() + pri), q
+        return float(2 * f_scale**2 * np.sum(np.sqrt(1 + d * d) - 1) + np.sum(r[n_data:] ** 2))
 
     x = np.asarray(x0, float)
     r = fun(x)
-    c, q = cost(r)
+    c = cost(r)
     lam = 1e-3
-    w = np.ones(len(r))
     for _ in range(max_iter):
         jm = jac(x)
-        np.divide(1.0, q, out=w[:n_data])
+        w = np.ones(len(r))
+        w[:n_data] = 1.0 / np.sqrt(1.0 + (r[:n_data] / f_scale) ** 2)
         jw = jm * w[:, None]
         a = jw.T @ jm
-        neg_g = -(jw.T @ r)
+        g = jw.T @ r
         damp = a.diagonal() + 1e-12
         while True:
             ad = a.copy()
             ad.flat[:: len(ad) + 1] += lam * damp
             try:
-                step = _solve_small(ad, neg_g)
+                step = _solve_small(ad, -g)
             except np.linalg.LinAlgError:
                 return None
             xn = x + step
             rn = fun(xn)
-            cn, qn = cost(rn)
-            if cn != cn:  # a NaN residual (every term is >= 0, so an infinite one gives inf)
-                cn = math.inf
+            cn = cost(rn) if np.all(np.isfinite(rn)) else math.inf
             if cn <= c:
                 lam = max(lam / 3, 1e-9)
                 break
             lam *= 8
             if lam > 1e8:
-                return x if np.isfinite(x).all() else None
-        done = c - cn <= 1e-6 * max(c, 1e-12) or np.abs(step).max() < 1e-8
-        x, r, c, q = xn, rn, cn, qn
+                return x if np.all(np.isfinite(x)) else None
+        done = c - cn <= 1e-6 * max(c, 1e-12) or np.max(np.abs(step)) < 1e-8
+        x, r, c = xn, rn, cn
         if done:
             break
-    return x if np.isfinite(x).all() else None
+    return x if np.all(np.isfinite(x)) else None
 
 
 def _fit_fruit_ellipse(
@@ -299,86 +269,59 @@ def _fit_fruit_ellipse(
     # geometry: the last evaluation's intermediates are kept, keyed by the x and points objects.
     cache: dict = {}
 
-    n_pri = 2 if stem_up is not None else 1
-
     def geometry(x):
-        """(a, b, cos, sin, across, along, s, t, sc, tc) at ``x`` over the current ``pts``: the
-        axes, the stem angle's cosine and sine, each point's (n,) offsets across / along the
-        stem, its ellipse-norm ``s`` and the norm of its gradient times ``s`` (``t``), and these
-        two clamped to at least 1e-12. In place where it can be (the same operations, fewer
-        temporaries)."""
+        """(a, b, cos, sin, across, along, s, t) at ``x`` over the current ``pts``: the axes, the
+        stem angle's cosine and sine, each point's offsets across / along the stem, its
+        ellipse-norm ``s`` and the norm of its gradient times ``s`` (``t``), unclamped."""
         if cache.get("x") is x and cache.get("pts") is pts:
             return cache["geometry"]
-        if cache.get("cols_of") is not pts:
-            cache.update(cols_of=pts, cols=(pts[:, 0].copy(), pts[:, 1].copy()))
-        px, py = cache["cols"]
         cx, cy, la, lk, th = x
         a, b = math.exp(la), math.exp(la + lk)
         ct, st = math.cos(th), math.sin(th)
-        dx, dy = px - cx, py - cy
-        along = dx * ct  # along the stem: dx ct + dy st
-        along += dy * st
-        across = dy * ct  # -dx st + dy ct, which is dy ct - dx st exactly
-        across -= dx * st
-        s = _norm2(across, a, along, b)
-        t = _norm2(across, a**2, along, b**2)
-        out = (a, b, ct, st, across, along, s, t, np.maximum(s, 1e-12), np.maximum(t, 1e-12))
+        dx, dy = pts[:, 0] - cx, pts[:, 1] - cy
+        along = dx * ct + dy * st  # along the stem
+        across = -dx * st + dy * ct
+        s = np.sqrt((across / a) ** 2 + (along / b) ** 2)
+        t = np.sqrt((across / a**2) ** 2 + (along / b**2) ** 2)
+        out = (a, b, ct, st, across, along, s, t)
         cache.update(x=x, pts=pts, geometry=out)
         return out
 
     def fun(x):
         _cx, _cy, _la, lk, th = x
-        *_, s, t, sc, _tc = geometry(x)
-        n = len(s)
-        out = np.empty(n + n_pri)
-        grad = t / sc
-        np.maximum(grad, 1e-12, out=grad)
-        res = np.subtract(s, 1.0, out=out[:n])
-        res /= grad
-        res *= scale
-        out[n] = (lk - mu) / sig
+        *_, s, t = geometry(x)
+        grad = t / np.maximum(s, 1e-12)
+        res = (s - 1.0) / np.maximum(grad, 1e-12) * scale
+        pri = [(lk - mu) / sig]
         if stem_up is not None:
-            out[n + 1] = math.remainder(th - theta0, math.pi) / tilt_sigma
-        return out
+            pri.append(math.remainder(th - theta0, math.pi) / tilt_sigma)
+        return np.concatenate([res, pri])
 
     def jac(x):
         # d res / d (cx, cy, log a, log(b/a), theta) of res = scale (s^2 - s) / T, with
         # s^2 = A^2/a^2 + B^2/b^2 and T^2 = A^2/a^4 + B^2/b^4 (A across, B along the stem).
-        a, b, ct, st, aa, bb, _s, _t, s, t = geometry(x)
-        f = s * s  # s^2 - s
-        f -= s
-        g = 2 * s  # 2 s - 1
-        g -= 1
+        a, b, ct, st, aa, bb, s, t = geometry(x)
+        s = np.maximum(s, 1e-12)
+        t = np.maximum(t, 1e-12)
+        f = s * s - s
+        g = 2 * s - 1
         tt = t * t
 
         def d(ds, dt):
-            """scale (g ds t - f dt) / tt, in place in ``ds`` and ``dt``."""
-            ds *= g
-            ds *= t
-            dt *= f
-            ds -= dt
-            ds *= scale
-            ds /= tt
-            return ds
+            return scale * (g * ds * t - f * dt) / tt
 
-        aa2, bb2 = aa * aa, bb * bb
-        r_aa = d(_quot(aa, a * a, s), _quot(aa, a**4, t))
-        r_bb = d(_quot(bb, b * b, s), _quot(bb, b**4, t))
-        r_a = d(_quot(-aa2, a**3, s), _quot(-2 * aa2, a**5, t))
-        r_b = d(_quot(-bb2, b**3, s), _quot(-2 * bb2, b**5, t))
+        aa2, bb2 = aa**2, bb**2
+        r_aa = d(aa / (a * a * s), aa / (a**4 * t))
+        r_bb = d(bb / (b * b * s), bb / (b**4 * t))
+        r_a = d(-aa2 / (a**3 * s), -2 * aa2 / (a**5 * t))
+        r_b = d(-bb2 / (b**3 * s), -2 * bb2 / (b**5 * t))
         n = len(aa)
-        out = np.zeros((n + n_pri, 5))
-        col = out[:n].T  # (5, n) views of the columns
-        np.multiply(r_aa, st, out=col[0])  # r_aa st - r_bb ct
-        col[0] -= r_bb * ct
-        np.multiply(r_aa, ct, out=col[1])  # -r_aa ct - r_bb st
-        np.negative(col[1], out=col[1])
-        col[1] -= r_bb * st
-        np.multiply(r_b, b, out=col[3])  # r_b b
-        np.multiply(r_a, a, out=col[2])  # r_a a + r_b b
-        col[2] += col[3]
-        np.multiply(r_bb, aa, out=col[4])  # -r_aa bb + r_bb aa, which is r_bb aa - r_aa bb
-        col[4] -= r_aa * bb
+        out = np.zeros((n + (2 if stem_up is not None else 1), 5))
+        out[:n, 0] = r_aa * st - r_bb * ct
+        out[:n, 1] = -r_aa * ct - r_bb * st
+        out[:n, 2] = r_a * a + r_b * b
+        out[:n, 3] = r_b * b
+        out[:n, 4] = -r_aa * bb + r_bb * aa
         out[n, 3] = 1.0 / sig
         if stem_up is not None:
             out[n + 1, 4] = 1.0 / tilt_sigma
@@ -407,32 +350,12 @@ def _fit_fruit_ellipse(
     return np.array([cx, cy]), math.exp(la), math.exp(la + lk)
 
 
-def _norm2(u: np.ndarray, a: float, v: np.ndarray, b: float) -> np.ndarray:
-    """(n,) ``np.sqrt((u / a) ** 2 + (v / b) ** 2)`` of (n,) ``u``, ``v``, bit for bit, with
-    two temporaries."""
-    p = u / a
-    p *= p
-    q = v / b
-    q *= q
-    p += q
-    return np.sqrt(p, out=p)
-
-
-def _quot(num: np.ndarray, c: float, v: np.ndarray) -> np.ndarray:
-    """(n,) ``num / (c * v)`` of (n,) ``num``, ``v`` and a scalar ``c``, with one temporary."""
-    den = np.multiply(v, c)
-    return np.divide(num, den, out=den)
-
-
 def _outward_normals(cnt: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """(M, 2) unit outward normals of the (M, 2) closed contour ``cnt`` of ``mask`` (from the
     local tangent over +-3 points, robust for non-convex outlines)."""
     h, w = mask.shape
-    m = len(cnt)
-    nb = 3 % m  # np.roll's shift
-    # nxt - prev with nxt = np.roll(cnt, -3), prev = np.roll(cnt, 3), as slices.
-    nxt = np.concatenate((cnt[nb:], cnt[:nb]))
-    prev = np.concatenate((cnt[m - nb :], cnt[: m - nb]))
+    nb = 3
+    prev, nxt = np.roll(cnt, nb, axis=0), np.roll(cnt, -nb, axis=0)
     tang = (nxt - prev).astype(float)
     normal = np.column_stack([tang[:, 1], -tang[:, 0]])
     nrm = np.linalg.norm(normal, axis=1)
@@ -440,42 +363,10 @@ def _outward_normals(cnt: np.ndarray, mask: np.ndarray) -> np.ndarray:
     normal /= nrm[:, None]
     # Orient outward: the point two steps along the normal must be outside the mask.
     test = np.rint(cnt + 2 * normal).astype(int)
-    tu, tv = test[:, 0], test[:, 1]
-    inside = ((tu >= 0) & (tu < w) & (tv >= 0) & (tv < h)) & mask[_clip(tv, h), _clip(tu, w)]
-    # inside.mean() > 0.5, in integers (the same test: the mean is 1/(2M) or more from 0.5).
-    return -normal if 2 * np.count_nonzero(inside) > m else normal
-
-
-def _clip(i: np.ndarray, n: int) -> np.ndarray:
-    """``np.clip(i, 0, n - 1)`` of an integer array, without its wrapper."""
-    return np.minimum(np.maximum(i, 0), n - 1)
-
-
-def _lab_profiles(color: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """(K, 3) float32 CIE L*a*b* (OpenCV's 8-bit scale) of the (H, W, 3) uint8 RGB ``color``
-    at the (K,) float pixel ``rows`` and ``cols``: bilinear, the edge pixel beyond the image.
-
-    Only the box the samples reach (and their bilinear neighbours) is converted: shifting
-    coordinates by a whole pixel is exact, so the samples are the whole image's, bit for bit."""
-    from scipy.ndimage import map_coordinates
-
-    h, w = color.shape[:2]
-    lo_r, hi_r, lo_c, hi_c = rows.min(), rows.max(), cols.min(), cols.max()
-    if np.isfinite([lo_r, hi_r, lo_c, hi_c]).all():
-        r0, c0 = min(max(int(lo_r), 0), h - 1), min(max(int(lo_c), 0), w - 1)
-        r1, c1 = max(min(int(hi_r) + 2, h), r0 + 1), max(min(int(hi_c) + 2, w), c0 + 1)
-    else:
-        r0, r1, c0, c1 = 0, h, 0, w
-    if r0 > 0:
-        rows = rows - r0
-    if c0 > 0:
-        cols = cols - c0
-    crop = np.ascontiguousarray(color[r0:r1, c0:c1], dtype=np.uint8)
-    lab = cv2.cvtColor(crop, cv2.COLOR_RGB2LAB).astype(np.float32)
-    return np.stack(
-        [map_coordinates(lab[..., c], [rows, cols], order=1, mode="nearest") for c in range(3)],
-        axis=-1,
-    )
+    inside = ((test[:, 0] >= 0) & (test[:, 0] < w) & (test[:, 1] >= 0) & (test[:, 1] < h)) & mask[
+        np.clip(test[:, 1], 0, h - 1), np.clip(test[:, 0], 0, w - 1)
+    ]
+    return -normal if inside.mean() > 0.5 else normal
 
 
 def snap_to_edges(
@@ -505,11 +396,17 @@ def snap_to_edges(
         points: (M, 2) float pixel (u, v) of contour pixels; normals: (M, 2) unit outward.
         color: (H, W, 3) uint8 RGB of the same image.
     """
+    from scipy.ndimage import map_coordinates
+
+    lab = cv2.cvtColor(np.ascontiguousarray(color, dtype=np.uint8), cv2.COLOR_RGB2LAB)
+    lab = lab.astype(np.float32)
     t = np.arange(-inside_px, outside_px + 1e-9, 0.25)
     q = points[:, None, :] + t[None, :, None] * normals[:, None, :]  # (M, T, 2)
-    prof = _lab_profiles(color, q[..., 1].ravel(), q[..., 0].ravel()).reshape(
-        len(points), len(t), 3
-    )
+    rows, cols = q[..., 1].ravel(), q[..., 0].ravel()
+    prof = np.stack(
+        [map_coordinates(lab[..., c], [rows, cols], order=1, mode="nearest") for c in range(3)],
+        axis=-1,
+    ).reshape(len(points), len(t), 3)
     fin, fout = prof[:, 0, :], prof[:, -1, :]
     d = fin - fout
     contrast = np.linalg.norm(d, axis=1)
@@ -570,8 +467,7 @@ def _free_edges(
     (the fit snaps along them)."""
     mask = np.asarray(mask, dtype=bool)
     h, w = mask.shape
-    mask8 = mask.astype(np.uint8)
-    contours, _ = cv2.findContours(mask8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         raise FitError("silhouette: the mask is empty")
     cnt = max(contours, key=len)[:, 0, :].astype(np.int64)  # (M, 2) u, v
@@ -583,29 +479,26 @@ def _free_edges(
     if depth_m is None:
         return cnt, free, normal
     depth = np.asarray(depth_m, dtype=float)
-    inner = cv2.erode(mask8, _SQUARE3, iterations=2).view(bool)
-    core = inner if np.count_nonzero(inner) >= 5 else mask
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2).astype(bool)
+    core = inner if inner.sum() >= 5 else mask
     zf = depth[core]
     zf = zf[np.isfinite(zf) & (zf > 0)]
     if len(zf) == 0:
         return cnt, free, normal
-    z_front = _median(zf)
-    radius_m = math.sqrt(np.count_nonzero(mask) / math.pi) * z_front / f_px
+    z_front = float(np.median(zf))
+    radius_m = math.sqrt(mask.sum() / math.pi) * z_front / f_px
     limb = z_front + 0.5 * radius_m
-    # All probes at once: (K, M, 2) pixels k along each normal, flattened.
-    k = np.array(probe_px, dtype=float)[:, None, None]
-    q = np.rint(cnt + k * normal).astype(int).reshape(-1, 2)
-    qu, qv = q[:, 0], q[:, 1]
-    ok = (qu >= 0) & (qu < w) & (qv >= 0) & (qv < h)
-    qu, qv = _clip(qu, w), _clip(qv, h)
-    zq = depth[qv, qu]
-    has_depth = np.isfinite(zq) & (zq > 0)
-    outside = ok & ~mask[qv, qu]
-    occluded = outside & has_depth & (zq < limb)
-    if occupied is not None:
-        # Another fruit just outside and no depth to tell: occluded if it is not behind.
-        occluded |= outside & np.asarray(occupied, bool)[qv, qu] & ~has_depth
-    free &= ~occluded.reshape(len(probe_px), len(cnt)).any(axis=0)
+    for k in probe_px:
+        q = np.rint(cnt + k * normal).astype(int)
+        ok = (q[:, 0] >= 0) & (q[:, 0] < w) & (q[:, 1] >= 0) & (q[:, 1] < h)
+        qu, qv = np.clip(q[:, 0], 0, w - 1), np.clip(q[:, 1], 0, h - 1)
+        zq = depth[qv, qu]
+        valid = ok & np.isfinite(zq) & (zq > 0) & ~mask[qv, qu]
+        free &= ~(valid & (zq < limb))
+        if occupied is not None:
+            # Another fruit just outside and no depth to tell: occluded if it is not behind.
+            other = ok & np.asarray(occupied, bool)[qv, qu] & ~mask[qv, qu]
+            free &= ~(other & ~(np.isfinite(zq) & (zq > 0)))
     return cnt, free, normal
 
 
