@@ -153,8 +153,8 @@ def _grow_one(win, m, c, r, tol, depth, intrinsics: CameraIntrinsics, claimed, c
     keep = np.zeros(n + 1, bool)
     keep[np.unique(lab[full])] = True
     if chroma is not None:
-        rest = inside & ~full & ~add & ~_view(claimed, nwin)
-        keep |= _looks_like(lab, n, _view(chroma, nwin), full, rest)
+        rest = inside & ~full & ~add & ~claimed[nwin[0] : nwin[1], nwin[2] : nwin[3]]
+        keep |= _looks_like(lab, n, chroma[nwin[0] : nwin[1], nwin[2] : nwin[3]], full, rest)
     keep[0] = False
     add &= keep[lab]
     if not add.any():
@@ -190,11 +190,6 @@ def ab_channels(color: np.ndarray) -> np.ndarray:
 
     lab = cv2.cvtColor(np.ascontiguousarray(color, dtype=np.uint8), cv2.COLOR_RGB2Lab)
     return lab[..., 1:].astype(np.float32)
-
-
-def _view(a: np.ndarray, win) -> np.ndarray:
-    """The (y0, y1, x0, x1) window ``win`` of ``a`` (a view)."""
-    return a[win[0] : win[1], win[2] : win[3]]
 
 
 def _rough_sphere(pts: np.ndarray, params, rng: np.random.Generator):

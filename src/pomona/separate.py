@@ -44,7 +44,6 @@ if TYPE_CHECKING:
 MIN_SPHERE_SHARE = 0.12
 _ORIGIN = np.zeros(3)
 
-
 __all__ = [
     "cluster_frustum",
     "join_parts",

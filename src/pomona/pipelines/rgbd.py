@@ -180,10 +180,7 @@ def _leftover_fruits(
         _view(taken, win)[m] = True
     extra = []
     for win, cam, mask, fr, inst in tried:
-        regions = leftovers(fr, mask & ~_view(taken, win), cam, cfg)
-        if not regions:
-            continue
-        for region, sel in regions:
+        for region, sel in leftovers(fr, mask & ~_view(taken, win), cam, cfg):
             sub = fr.subset(sel)
             parts = separate_fruits(sub, region, cam, cfg, rng)
             extra += [(win, m, inst, sub.points_cam[g]) for m, g in parts]
@@ -276,7 +273,7 @@ def process_frame(
     t0 = time.perf_counter()
     # Masks that may stop short of their fruit's pieces beyond a leaf grow into those that look
     # like the fruit.
-    chroma = None if masks_complete(seg) else ab_channels(color)
+    chroma = ab_channels(color) if cfg.grow_masks and not masks_complete(seg) else None
     if cfg.grow_masks:
         candidates = grow_masks(candidates, depth, intrinsics, cfg, rng, chroma=chroma)
     candidates += _leftover_fruits(tried, candidates, depth, intrinsics, cfg, rng, chroma)
