@@ -6,7 +6,7 @@ timed (best of 5 each, one core), interleaved with reference implementations of 
 (the scipy.ndimage version it replaced: same regions dropped, checked here). The 3D stages' time
 per frame (cluster + fit, median) is printed too.
 
-Run: .venv/bin/python benchmarks/bench_helpers2d.py  (about half a minute)
+Run: .venv/bin/python benchmarks/bench_helpers2d.py  (about 10 s)
 """
 
 from __future__ import annotations
