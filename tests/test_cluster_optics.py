@@ -54,10 +54,12 @@ def test_same_ordering_as_sklearn_on_same_geodesics(seed, min_samples, max_eps):
     assert np.isinf(r.reachability).sum() >= 2  # at least one start per component
 
 
-def test_same_ordering_on_touching_fruit_frustum():
+@pytest.mark.parametrize("max_eps", [0.01, 0.03])
+def test_same_ordering_on_touching_fruit_frustum(max_eps):
+    # 0.01: a few dozen neighbours per point within max_eps; 0.03: hundreds.
     sc = touching_fruits(2, n_points=400, rng=3)
-    _, sk = _sklearn_on_same_geodesics(sc.points, 10, 0.03, 10)
-    r = manifold_optics(sc.points, min_samples=10, max_eps=0.03)
+    _, sk = _sklearn_on_same_geodesics(sc.points, 10, max_eps, 10)
+    r = manifold_optics(sc.points, min_samples=10, max_eps=max_eps)
     np.testing.assert_array_equal(r.ordering, sk.ordering_)
     np.testing.assert_allclose(r.reachability, sk.reachability_, rtol=1e-12)
 
@@ -168,19 +170,3 @@ def test_errors():
         manifold_optics(p, min_cluster_size=1.5)
     with pytest.raises(InputError, match="n_neighbors"):
         neighbor_graph(p, n_neighbors=0)
-
-
-@pytest.mark.parametrize("max_eps", [0.01, 0.03])
-def test_heap_and_block_orderings_agree(max_eps):
-    from pomona.cluster.graph import bounded_geodesics, neighbor_graph
-    from pomona.cluster.optics import _DECIMALS, _ordering_blocks, _ordering_heap
-
-    sc = touching_fruits(2, n_points=600, rng=3)
-    g = neighbor_graph(sc.points, n_neighbors=10, max_edge=max_eps)
-    d, core = bounded_geodesics(g, max_eps, min_samples=10)
-    core[core > max_eps] = np.inf
-    core = np.around(core, _DECIMALS)
-    args = (len(sc.points), d.indptr, d.indices, d.data, core)
-    a, b = _ordering_heap(*args), _ordering_blocks(*args)
-    for x, y in zip(a, b, strict=True):
-        np.testing.assert_array_equal(x, y)

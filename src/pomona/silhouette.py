@@ -13,16 +13,15 @@ off-axis stretch biases the size. An ellipse is fitted too, for fruits that are 
 
 from __future__ import annotations
 
-import contextlib
 import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from pomona._jit import njit, solve_small
 from pomona.camera import CameraIntrinsics
 from pomona.errors import FitError, InputError
-from pomona.fit.sphere import _solve_small
 from pomona.frustum import rotation_to_z
 
 # A level camera (OpenCV frame: y down) sees hanging fruit with the stem up.
@@ -87,23 +86,60 @@ def _dist2(xy: np.ndarray, c: np.ndarray) -> np.ndarray:
     return np.sqrt(dx * dx + dy * dy)
 
 
-def _least_squares(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """argmin |a x - b| for a tall (M, 3) ``a``: the normal equations (cheap), or an SVD where
+@njit
+def _normal_solve(a, b):
+    """argmin |a x - b| for a tall (M, K) ``a``: the normal equations (cheap), or an SVD where
     they are singular."""
-    try:
-        return _solve_small(a.T @ a, a.T @ b)
-    except np.linalg.LinAlgError:
-        return np.linalg.lstsq(a, b, rcond=None)[0]
+    x, ok = solve_small(a.T @ a, a.T @ b)
+    if ok:
+        return x
+    return np.linalg.lstsq(a, b)[0]
 
 
-def _circle_jacobian(dx: np.ndarray, dy: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """(M, 3) Jacobian of the orthogonal distances ``|p - c| - r`` in (cx, cy, r), from the
-    offsets ``p - c`` (two (M,) arrays) and their (non-zero) norms ``dist`` (M,)."""
-    jac = np.empty((len(dist), 3))
-    jac[:, 0] = -dx / dist
-    jac[:, 1] = -dy / dist
+@njit
+def _circle_fit(x, y):
+    """Algebraic (Kasa) circle fit of points (``x``, ``y`` (M,)) refined by three Gauss-Newton
+    steps on orthogonal distances: ``(cx, cy, r, r_std, c_std)``, the standard errors of the
+    radius and of (the larger of) the centre's coordinates from the covariance at the last step
+    (inf for three points or fewer, or a singular problem)."""
+    m = len(x)
+    a = np.empty((m, 3))
+    a[:, 0] = 2 * x
+    a[:, 1] = 2 * y
+    a[:, 2] = 1.0
+    sol = _normal_solve(a, x * x + y * y)
+    cx, cy = sol[0], sol[1]
+    r = math.sqrt(max(sol[2] + cx * cx + cy * cy, 0.0))
+    jac = np.empty((m, 3))
     jac[:, 2] = -1.0
-    return jac
+    res = np.empty(m)
+    for _ in range(3):
+        for i in range(m):
+            dx, dy = x[i] - cx, y[i] - cy
+            dist = math.sqrt(dx * dx + dy * dy)
+            if dist == 0:
+                dist = 1e-12
+            jac[i, 0] = -dx / dist
+            jac[i, 1] = -dy / dist
+            res[i] = dist - r
+        step = _normal_solve(jac, -res)
+        cx, cy, r = cx + step[0], cy + step[1], r + step[2]
+    r_std = c_std = np.inf
+    if m > 3:
+        s2 = (res @ res) / (m - 3)
+        h = jac.T @ jac
+        cov = np.empty((3, 3))
+        ok = True
+        for k in range(3):
+            e = np.zeros(3)
+            e[k] = 1.0
+            col, good = solve_small(h, e)
+            ok = ok and good
+            cov[:, k] = col * s2
+        if ok:
+            r_std = math.sqrt(max(cov[2, 2], 0.0))
+            c_std = math.sqrt(max(cov[0, 0], cov[1, 1], 0.0))
+    return cx, cy, r, r_std, c_std
 
 
 def _circle_lsq(xy: np.ndarray) -> tuple[np.ndarray, float, float, float]:
@@ -115,30 +151,8 @@ def _circle_lsq(xy: np.ndarray) -> tuple[np.ndarray, float, float, float]:
         xy: (M, 2) points (centre-view tangent units, say).
     """
     x, y = np.array(xy, dtype=float, order="F").T  # contiguous coordinate rows
-    a = np.empty((len(x), 3))
-    a[:, 0] = 2 * x
-    a[:, 1] = 2 * y
-    a[:, 2] = 1.0
-    b = x * x + y * y
-    sol = _least_squares(a, b)
-    c = sol[:2]
-    r = math.sqrt(max(sol[2] + c @ c, 0.0))
-    for _ in range(3):
-        dx, dy = x - c[0], y - c[1]
-        dist = np.sqrt(dx * dx + dy * dy)
-        dist[dist == 0] = 1e-12
-        jac = _circle_jacobian(dx, dy, dist)
-        res = dist - r
-        step = _least_squares(jac, -res)
-        c, r = c + step[:2], r + step[2]
-    r_std = c_std = math.inf
-    if len(x) > 3:
-        s2 = float(res @ res) / (len(x) - 3)
-        with contextlib.suppress(np.linalg.LinAlgError):
-            cov = s2 * np.linalg.inv(jac.T @ jac)
-            r_std = math.sqrt(max(cov[2, 2], 0.0))
-            c_std = math.sqrt(max(cov[0, 0], cov[1, 1], 0.0))
-    return c, float(r), r_std, c_std
+    cx, cy, r, r_std, c_std = _circle_fit(x, y)
+    return np.array([cx, cy]), float(r), float(r_std), float(c_std)
 
 
 def _circle_through(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -181,49 +195,123 @@ def _limb_points(xy: np.ndarray, f_px: float, r_max: float, tol_px: float = 1.0)
     return res[best] > -2 * tol_px
 
 
-def _robust_lm(fun, jac, x0: np.ndarray, *, n_data: int, f_scale: float, max_iter: int = 40):
-    """Levenberg-Marquardt with a soft-L1 loss on the first ``n_data`` residuals (IRLS weights
-    ``1 / sqrt(1 + (r / f_scale)^2)``) and plain squares on the rest (the priors). A few
-    parameters and a few hundred residuals: a small loop is many times cheaper than
-    ``scipy.optimize.least_squares`` here. Returns the solution, or None if it is not finite."""
+@njit
+def _ellipse_residuals(pts, x, scale, jac):
+    """First-order orthogonal distances (M,) of (M, 2) outline points from the ellipse ``x`` =
+    ``(cx, cy, log a, log(b / a), theta)`` (``a`` across the stem, ``b`` along it, ``theta``
+    the stem direction's angle), times ``scale``; with ``jac`` of shape (M', 5), M' >= M, its
+    first M rows are filled with their derivatives in ``x`` (pass a (0, 5) array for none).
 
-    def cost(r):
-        d = r[:n_data] / f_scale
-        return float(2 * f_scale**2 * np.sum(np.sqrt(1 + d * d) - 1) + np.sum(r[n_data:] ** 2))
+    With ``s^2 = A^2/a^2 + B^2/b^2`` and ``T^2 = A^2/a^4 + B^2/b^4`` (A across, B along the
+    stem) the residual is ``scale (s^2 - s) / T``."""
+    cx, cy, la, lk, th = x[0], x[1], x[2], x[3], x[4]
+    a, b = math.exp(la), math.exp(la + lk)
+    ct, st = math.cos(th), math.sin(th)
+    m = pts.shape[0]
+    out = np.empty(m)
+    want = jac.shape[0] >= m
+    for i in range(m):
+        dx, dy = pts[i, 0] - cx, pts[i, 1] - cy
+        bb = dx * ct + dy * st  # along the stem
+        aa = -dx * st + dy * ct  # across
+        s0 = math.sqrt((aa / a) ** 2 + (bb / b) ** 2)
+        t0 = math.sqrt((aa / a**2) ** 2 + (bb / b**2) ** 2)
+        grad = t0 / max(s0, 1e-12)
+        out[i] = (s0 - 1.0) / max(grad, 1e-12) * scale
+        if not want:
+            continue
+        s, t = max(s0, 1e-12), max(t0, 1e-12)
+        f, g, tt = s * s - s, 2 * s - 1, t * t
+        # d res = scale (g ds t - f dt) / t^2 for the derivatives (ds, dt) of s and T.
+        r_aa = scale * (g * (aa / (a * a * s)) * t - f * (aa / (a**4 * t))) / tt
+        r_bb = scale * (g * (bb / (b * b * s)) * t - f * (bb / (b**4 * t))) / tt
+        r_a = scale * (g * (-(aa**2) / (a**3 * s)) * t - f * (-2 * aa**2 / (a**5 * t))) / tt
+        r_b = scale * (g * (-(bb**2) / (b**3 * s)) * t - f * (-2 * bb**2 / (b**5 * t))) / tt
+        jac[i, 0] = r_aa * st - r_bb * ct
+        jac[i, 1] = -r_aa * ct - r_bb * st
+        jac[i, 2] = r_a * a + r_b * b
+        jac[i, 3] = r_b * b
+        jac[i, 4] = -r_aa * bb + r_bb * aa
+    return out
 
-    x = np.asarray(x0, float)
-    r = fun(x)
-    c = cost(r)
+
+@njit
+def _ellipse_map(pts, x0, scale, mu, sig, stem, theta0, tilt_sigma, f_scale, max_iter):
+    """MAP ellipse of (M, 2) outline points by Levenberg-Marquardt: ``(x, ok)``, ``x`` as in
+    :func:`_ellipse_residuals`.
+
+    The data residuals carry a soft-L1 loss (IRLS weights ``1 / sqrt(1 + (r / f_scale)^2)``),
+    the priors plain squares: ``(log(b / a) - mu) / sig`` and, with ``stem``, the stem angle's
+    offset from ``theta0`` (modulo pi) over ``tilt_sigma``. ``ok`` is False where a step was
+    singular or the solution is not finite."""
+    m = pts.shape[0]
+    n_res = m + (2 if stem else 1)
+    jac = np.zeros((n_res, 5))
+    jac[m, 3] = 1.0 / sig
+    if stem:
+        jac[m + 1, 4] = 1.0 / tilt_sigma
+    r = np.empty(n_res)
+
+    def residuals(x, jac_out):
+        r[:m] = _ellipse_residuals(pts, x, scale, jac_out)
+        r[m] = (x[3] - mu) / sig
+        if stem:
+            d = x[4] - theta0
+            r[m + 1] = (d - math.pi * np.round(d / math.pi)) / tilt_sigma
+
+    def cost():
+        total = 0.0
+        for i in range(m):
+            d = r[i] / f_scale
+            total += math.sqrt(1 + d * d) - 1
+        total *= 2 * f_scale**2
+        for i in range(m, n_res):
+            total += r[i] ** 2
+        return total
+
+    no_jac = np.zeros((0, 5))
+    x = x0.copy()
+    residuals(x, no_jac)
+    c = cost()
     lam = 1e-3
+    a = np.empty((5, 5))
+    g = np.empty(5)
     for _ in range(max_iter):
-        jm = jac(x)
-        w = np.ones(len(r))
-        w[:n_data] = 1.0 / np.sqrt(1.0 + (r[:n_data] / f_scale) ** 2)
-        jw = jm * w[:, None]
-        a = jw.T @ jm
-        g = jw.T @ r
-        damp = a.diagonal() + 1e-12
+        residuals(x, jac)
+        r_x = r.copy()
+        a[:] = 0.0
+        g[:] = 0.0
+        for i in range(n_res):
+            w = 1.0 / math.sqrt(1.0 + (r_x[i] / f_scale) ** 2) if i < m else 1.0
+            for j in range(5):
+                wj = w * jac[i, j]
+                g[j] += wj * r_x[i]
+                for k in range(j, 5):
+                    a[j, k] += wj * jac[i, k]
+        for j in range(5):
+            for k in range(j):
+                a[j, k] = a[k, j]
         while True:
             ad = a.copy()
-            ad.flat[:: len(ad) + 1] += lam * damp
-            try:
-                step = _solve_small(ad, -g)
-            except np.linalg.LinAlgError:
-                return None
+            for j in range(5):
+                ad[j, j] += lam * (a[j, j] + 1e-12)
+            step, ok = solve_small(ad, -g)
+            if not ok:
+                return x, False
             xn = x + step
-            rn = fun(xn)
-            cn = cost(rn) if np.all(np.isfinite(rn)) else math.inf
+            residuals(xn, no_jac)
+            cn = cost() if np.all(np.isfinite(r)) else np.inf
             if cn <= c:
                 lam = max(lam / 3, 1e-9)
                 break
             lam *= 8
             if lam > 1e8:
-                return x if np.all(np.isfinite(x)) else None
+                return x, bool(np.all(np.isfinite(x)))
         done = c - cn <= 1e-6 * max(c, 1e-12) or np.max(np.abs(step)) < 1e-8
-        x, r, c = xn, rn, cn
+        x, c = xn, cn
         if done:
             break
-    return x if np.all(np.isfinite(x)) else None
+    return x, bool(np.all(np.isfinite(x)))
 
 
 def _fit_fruit_ellipse(
@@ -246,9 +334,10 @@ def _fit_fruit_ellipse(
     Parameters ``(cx, cy, log a, log(b / a), theta)``: ``a`` across the stem, ``b`` along it,
     ``theta`` the stem direction's angle. Residuals are first-order orthogonal distances in
     units of the edge noise, with a soft-L1 loss; the priors are Gaussian on ``log(b / a)`` and
-    (with ``stem_up``) on ``theta`` about the projected ``stem_up``.
+    (with ``stem_up``) on ``theta`` about the projected ``stem_up`` (:func:`_ellipse_map`).
     """
     mu, sig = aspect_prior
+    theta0 = 0.0
     if stem_up is not None:
         up = rot @ np.asarray(stem_up, float)
         if math.hypot(up[0], up[1]) < 0.3:  # looking along the stem: no direction to prefer
@@ -263,81 +352,22 @@ def _fit_fruit_ellipse(
         )
         theta0 = math.radians(ang)  # OpenCV's first axis; the fit decides which is which
     scale = f_px / _EDGE_NOISE_PX
+    xy = np.ascontiguousarray(xy, dtype=float)
+    no_jac = np.zeros((0, 5))
 
     pts = xy if start is None else xy[start]
-    # fun(x) and then jac(x) at the same x (as _robust_lm calls them) share the outline
-    # geometry: the last evaluation's intermediates are kept, keyed by the x and points objects.
-    cache: dict = {}
-
-    def geometry(x):
-        """(a, b, cos, sin, across, along, s, t) at ``x`` over the current ``pts``: the axes, the
-        stem angle's cosine and sine, each point's offsets across / along the stem, its
-        ellipse-norm ``s`` and the norm of its gradient times ``s`` (``t``), unclamped."""
-        if cache.get("x") is x and cache.get("pts") is pts:
-            return cache["geometry"]
-        cx, cy, la, lk, th = x
-        a, b = math.exp(la), math.exp(la + lk)
-        ct, st = math.cos(th), math.sin(th)
-        dx, dy = pts[:, 0] - cx, pts[:, 1] - cy
-        along = dx * ct + dy * st  # along the stem
-        across = -dx * st + dy * ct
-        s = np.sqrt((across / a) ** 2 + (along / b) ** 2)
-        t = np.sqrt((across / a**2) ** 2 + (along / b**2) ** 2)
-        out = (a, b, ct, st, across, along, s, t)
-        cache.update(x=x, pts=pts, geometry=out)
-        return out
-
-    def fun(x):
-        _cx, _cy, _la, lk, th = x
-        *_, s, t = geometry(x)
-        grad = t / np.maximum(s, 1e-12)
-        res = (s - 1.0) / np.maximum(grad, 1e-12) * scale
-        pri = [(lk - mu) / sig]
-        if stem_up is not None:
-            pri.append(math.remainder(th - theta0, math.pi) / tilt_sigma)
-        return np.concatenate([res, pri])
-
-    def jac(x):
-        # d res / d (cx, cy, log a, log(b/a), theta) of res = scale (s^2 - s) / T, with
-        # s^2 = A^2/a^2 + B^2/b^2 and T^2 = A^2/a^4 + B^2/b^4 (A across, B along the stem).
-        a, b, ct, st, aa, bb, s, t = geometry(x)
-        s = np.maximum(s, 1e-12)
-        t = np.maximum(t, 1e-12)
-        f = s * s - s
-        g = 2 * s - 1
-        tt = t * t
-
-        def d(ds, dt):
-            return scale * (g * ds * t - f * dt) / tt
-
-        aa2, bb2 = aa**2, bb**2
-        r_aa = d(aa / (a * a * s), aa / (a**4 * t))
-        r_bb = d(bb / (b * b * s), bb / (b**4 * t))
-        r_a = d(-aa2 / (a**3 * s), -2 * aa2 / (a**5 * t))
-        r_b = d(-bb2 / (b**3 * s), -2 * bb2 / (b**5 * t))
-        n = len(aa)
-        out = np.zeros((n + (2 if stem_up is not None else 1), 5))
-        out[:n, 0] = r_aa * st - r_bb * ct
-        out[:n, 1] = -r_aa * ct - r_bb * st
-        out[:n, 2] = r_a * a + r_b * b
-        out[:n, 3] = r_b * b
-        out[:n, 4] = -r_aa * bb + r_bb * aa
-        out[n, 3] = 1.0 / sig
-        if stem_up is not None:
-            out[n + 1, 4] = 1.0 / tilt_sigma
-        return out
-
     x = np.array([c0[0], c0[1], math.log(r0), mu, theta0])
     for _ in range(3):
-        x = _robust_lm(fun, jac, x, n_data=len(pts), f_scale=2.0)
-        if x is None:
+        x, ok = _ellipse_map(
+            pts, x, scale, mu, sig, stem_up is not None, theta0, tilt_sigma, 2.0, 40
+        )
+        if not ok:
             return None
         # As for the circle, edges misread as free lie inside the outline: refit on the free
         # points that are not well inside this ellipse (which re-admits a flattened fruit's
         # flanks that lie inside the circle through its sides).
         old = pts
-        pts = xy
-        res = fun(x)[: len(pts)] * _EDGE_NOISE_PX  # pixels, < 0 inside
+        res = _ellipse_residuals(xy, x, scale, no_jac) * _EDGE_NOISE_PX  # pixels, < 0 inside
         spread = 1.4826 * float(np.median(np.abs(res)))
         keep = res > -max(inner_trim_px, 2.5 * spread)
         if keep.sum() < 12:

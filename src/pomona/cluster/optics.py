@@ -12,8 +12,8 @@ the same rounding of distances to 15 decimals, the same choice of the next point
 reachability, the smallest index on ties, including among unreachable points), so on the same
 distances it gives the same ordering, reachability and predecessors. It differs in cost: distances
 come from a sparse matrix holding only the pairs within ``max_eps``, and the next point is found
-with a two-level minimum (blocks of about sqrt(n) points and their minima), so one step costs
-O(sqrt(n) + neighbours) instead of O(n).
+with a binary heap in a compiled loop (:mod:`pomona._jit`), so one step costs O(neighbours x
+log(edges)) instead of O(n).
 
 Clusters are then extracted from the reachability plot with scikit-learn's
 ``cluster_optics_dbscan`` (a threshold ``eps``, DBSCAN-like; by default "auto", 1.2 x the median
@@ -23,7 +23,6 @@ OPTICS predecessor's cluster.
 
 from __future__ import annotations
 
-import heapq
 import logging
 import math
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
+from pomona._jit import njit
 from pomona.cluster.graph import bounded_geodesics, check_points, neighbor_graph
 from pomona.errors import InputError
 
@@ -169,15 +169,7 @@ def optics_ordering(
     core[core > max_eps] = np.inf
     np.around(core, decimals=_DECIMALS, out=core)
 
-    # Two equivalent selection structures: a heap is cheaper where points have few neighbours
-    # within max_eps (the road's thinned frustums), a two-level block minimum where they have
-    # many (each point's update then stays one vectorised step).
-    if len(data) <= _HEAP_MAX_MEAN_NEIGHBOURS * max(n, 1):
-        return _ordering_heap(n, indptr, indices, data, core)
-    return _ordering_blocks(n, indptr, indices, data, core)
-
-
-_HEAP_MAX_MEAN_NEIGHBOURS = 64
+    return _ordering_heap(n, indptr, indices, data, core)
 
 
 def _ordering_heap(n, indptr, indices, data, core):
@@ -185,18 +177,57 @@ def _ordering_heap(n, indptr, indices, data, core):
     reach = np.full(n, np.inf)
     pred = np.full(n, -1, dtype=np.int64)
     ordering = np.empty(n, dtype=np.int64)
-    processed = np.zeros(n, dtype=bool)
     # Reachability distances are max(distance, core) rounded; rounding is monotone and the core
     # distances are rounded already, so the distances can be rounded once, up front.
-    data_r = np.around(data, decimals=_DECIMALS)
-    # The unprocessed point of least reachability, ties to the smallest index (as scikit-learn):
-    # a heap of (reachability, index) with stale entries skipped on the way out.
-    heap: list[tuple[float, int]] = []
+    data_r = np.around(np.asarray(data, dtype=np.float64), decimals=_DECIMALS)
+    _heap_order(
+        np.asarray(indptr, np.int64),
+        np.asarray(indices, np.int64),
+        data_r,
+        core,
+        reach,
+        pred,
+        ordering,
+    )
+    return ordering, core, reach, pred
+
+
+@njit
+def _heap_less(hr, hq, i, j):
+    """Heap entry ``i`` before entry ``j``: smaller reachability, then smaller index."""
+    return hr[i] < hr[j] or (hr[i] == hr[j] and hq[i] < hq[j])
+
+
+@njit
+def _heap_order(indptr, indices, data_r, core, reach, pred, ordering):
+    """The ordering loop of :func:`_ordering_heap`, filling ``reach``, ``pred`` and ``ordering``
+    (N,) in place. The unprocessed point of least reachability, ties to the smallest index (as
+    scikit-learn): a binary heap of (reachability, index) with stale entries skipped on the way
+    out (every push follows an improvement of one edge, so the edges bound the heap's size)."""
+    n = len(reach)
+    processed = np.zeros(n, np.bool_)
+    hr = np.empty(len(indices) + 1)
+    hq = np.empty(len(indices) + 1, np.int64)
+    size = 0
     first_unprocessed = 0
     for k in range(n):
         p = -1
-        while heap:
-            r, q = heapq.heappop(heap)
+        while size > 0:
+            r, q = hr[0], hq[0]
+            size -= 1
+            hr[0], hq[0] = hr[size], hq[size]
+            i = 0
+            while True:  # sift the moved entry down
+                a, b, m = 2 * i + 1, 2 * i + 2, i
+                if a < size and _heap_less(hr, hq, a, m):
+                    m = a
+                if b < size and _heap_less(hr, hq, b, m):
+                    m = b
+                if m == i:
+                    break
+                hr[i], hr[m] = hr[m], hr[i]
+                hq[i], hq[m] = hq[m], hq[i]
+                i = m
             if not processed[q] and r == reach[q]:
                 p = q
                 break
@@ -210,72 +241,23 @@ def _ordering_heap(n, indptr, indices, data, core):
         c = core[p]
         if c == np.inf:
             continue
-        s, e = indptr[p], indptr[p + 1]
-        nb = indices[s:e]
-        rd = np.maximum(data_r[s:e], c)
-        imp = (rd < reach[nb]) & ~processed[nb]
-        if not imp.any():
-            continue
-        nb, rd = nb[imp], rd[imp]
-        reach[nb] = rd
-        pred[nb] = p
-        for q, r in zip(nb.tolist(), rd.tolist(), strict=True):
-            heapq.heappush(heap, (r, q))
-    return ordering, core, reach, pred
-
-
-def _ordering_blocks(n, indptr, indices, data, core):
-    """OPTICS ordering with a two-level block minimum; see :func:`optics_ordering`."""
-    reach = np.full(n, np.inf)
-    pred = np.full(n, -1, dtype=np.int64)
-    ordering = np.empty(n, dtype=np.int64)
-    processed = np.zeros(n, dtype=bool)
-    # Two-level minimum over the unprocessed points' reachability: key[i] = reach[i] while i is
-    # unprocessed, inf after; blockmin[b] = min of key over block b. Blocks are contiguous index
-    # ranges, so the first block holding the minimum also holds its smallest index (sklearn ties).
-    bs = max(16, math.isqrt(max(n, 1)))
-    nblocks = -(-n // bs) if n else 0
-    key = np.full(nblocks * bs, np.inf)
-    blockmin = np.full(nblocks, np.inf)
-    first_unprocessed = 0
-    for k in range(n):
-        b = int(blockmin.argmin())
-        if blockmin[b] == np.inf:
-            # Nothing reachable is waiting: start a new group at the smallest unprocessed index.
-            while processed[first_unprocessed]:
-                first_unprocessed += 1
-            p = first_unprocessed
-        else:
-            p = b * bs + int(key[b * bs : (b + 1) * bs].argmin())
-        processed[p] = True
-        ordering[k] = p
-        key[p] = np.inf
-        bp = p // bs
-        blockmin[bp] = key[bp * bs : (bp + 1) * bs].min()
-        c = core[p]
-        if c == np.inf:
-            continue
-        s, e = indptr[p], indptr[p + 1]
-        nb = indices[s:e]
-        m = ~processed[nb]
-        nb = nb[m]
-        if not nb.size:
-            continue
-        rd = np.maximum(data[s:e][m], c)
-        np.around(rd, decimals=_DECIMALS, out=rd)
-        imp = rd < reach[nb]
-        nb = nb[imp]
-        if not nb.size:
-            continue
-        rd = rd[imp]
-        reach[nb] = rd
-        pred[nb] = p
-        key[nb] = rd
-        blk = nb // bs  # nb is sorted, so blk is too
-        starts = np.flatnonzero(np.concatenate(([True], blk[1:] != blk[:-1])))
-        ub = blk[starts]
-        blockmin[ub] = np.minimum(blockmin[ub], np.minimum.reduceat(rd, starts))
-    return ordering, core, reach, pred
+        for e in range(indptr[p], indptr[p + 1]):
+            q = indices[e]
+            rd = max(data_r[e], c)
+            if processed[q] or not rd < reach[q]:
+                continue
+            reach[q] = rd
+            pred[q] = p
+            i = size  # push, and sift it up
+            hr[i], hq[i] = rd, q
+            size += 1
+            while i > 0:
+                par = (i - 1) // 2
+                if not _heap_less(hr, hq, i, par):
+                    break
+                hr[i], hr[par] = hr[par], hr[i]
+                hq[i], hq[par] = hq[par], hq[i]
+                i = par
 
 
 def _resolve_size(size: int | float, n: int, name: str) -> int:

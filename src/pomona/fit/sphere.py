@@ -15,8 +15,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg.lapack import dgesv as _dgesv
 
+from pomona._jit import njit, solve_small
 from pomona.errors import FitError, InputError
 
 log = logging.getLogger(__name__)
@@ -157,6 +157,70 @@ def _sphere_jacobian(out: np.ndarray, dx, dy, dz, n: np.ndarray) -> np.ndarray:
     return out
 
 
+@njit
+def _sphere_cost(p, w, c, r):
+    """Sum of (weighted) squared orthogonal distances of (N, 3) ``p`` to a sphere; ``w`` (N,)
+    or empty for unit weights."""
+    total = 0.0
+    for i in range(p.shape[0]):
+        dx, dy, dz = p[i, 0] - c[0], p[i, 1] - c[1], p[i, 2] - c[2]
+        res = math.sqrt(dx * dx + dy * dy + dz * dz) - r
+        total += res * res * (w[i] if w.size else 1.0)
+    return total
+
+
+@njit
+def _lm_sphere(p, w, c, r, max_iter, tol):
+    """Levenberg-Marquardt steps of :func:`_geometric` from the sphere (``c`` (3,), ``r``):
+    the refined (centre, radius). ``p`` (N, 3) points, ``w`` (N,) weights or empty."""
+    lam = 1e-3
+    cost = _sphere_cost(p, w, c, r)
+    h = np.empty((4, 4))
+    g = np.empty(4)
+    jr = np.empty(4)
+    for _ in range(max_iter):
+        h[:] = 0.0
+        g[:] = 0.0
+        for i in range(p.shape[0]):
+            dx, dy, dz = p[i, 0] - c[0], p[i, 1] - c[1], p[i, 2] - c[2]
+            n = math.sqrt(dx * dx + dy * dy + dz * dz)
+            res = n - r
+            nn = n if n > 0 else 1.0
+            jr[0], jr[1], jr[2], jr[3] = -dx / nn, -dy / nn, -dz / nn, -1.0
+            wi = w[i] if w.size else 1.0
+            for a in range(4):
+                wa = wi * jr[a]
+                g[a] += wa * res
+                for b in range(a, 4):
+                    h[a, b] += wa * jr[b]
+        for a in range(4):
+            for b in range(a):
+                h[a, b] = h[b, a]
+        improved = False
+        for _ in range(10):
+            m = h.copy()
+            for a in range(4):
+                m[a, a] += lam * (h[a, a] + 1e-30)
+            step, ok = solve_small(m, -g)
+            if not ok:
+                break
+            c_new = c + step[:3]
+            r_new = r + step[3]
+            cost_new = _sphere_cost(p, w, c_new, r_new)
+            if cost_new <= cost:
+                improved = True
+                lam = max(lam / 10.0, 1e-12)
+                break
+            lam *= 10.0
+        if not improved:
+            break
+        rel = abs(cost - cost_new) / max(cost, 1e-300)
+        c, r, cost = c_new, r_new, cost_new
+        if rel < tol or math.sqrt(step @ step) < 1e-12 * max(r, 1e-12):
+            break
+    return c, r
+
+
 def _geometric(
     p: np.ndarray,
     center: np.ndarray,
@@ -166,79 +230,33 @@ def _geometric(
     max_iter: int = 50,
     tol: float = 1e-12,
 ) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
-    """Levenberg-Marquardt on orthogonal distances from a starting sphere.
-
-    The points are held as three coordinate rows and the 4x4 normal equations are solved by
-    LAPACK directly: the loop's cost is a few vector operations per step.
+    """Levenberg-Marquardt on orthogonal distances from a starting sphere (a compiled loop,
+    :func:`_lm_sphere`), and the covariance at its solution.
 
     Returns:
         center (3,), radius, residuals (N,) and the 4x4 covariance of (cx, cy, cz, R) in m^2.
     """
-    px, py, pz = np.array(p, dtype=np.float64, order="F").T  # contiguous coordinate rows
-    c = np.asarray(center, dtype=np.float64).copy()
-    r = float(radius)
-    ww = None if w is None else np.asarray(w, dtype=np.float64)
-    lam = 1e-3
-
-    def eval_at(cc: np.ndarray, rr: float):
-        dx, dy, dz = px - cc[0], py - cc[1], pz - cc[2]
-        n = np.sqrt(dx * dx + dy * dy + dz * dz)
-        res = n - rr
-        sq = res * res
-        return (dx, dy, dz), n, float((sq if ww is None else ww * sq).sum())
-
+    p = np.ascontiguousarray(p, dtype=np.float64)
+    ww = np.empty(0) if w is None else np.ascontiguousarray(w, dtype=np.float64)
+    c = np.array(center, dtype=np.float64)
+    c, r = _lm_sphere(p, ww, c, float(radius), max_iter, tol)
+    px, py, pz = p.T
+    d = (px - c[0], py - c[1], pz - c[2])
+    n = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    res = n - r
     jac = np.empty((len(px), 4))
     jac[:, 3] = -1.0
-    d, n, cost = eval_at(c, r)
-    for _ in range(max_iter):
-        _sphere_jacobian(jac, *d, n)
-        res = n - r
-        # A scaled copy, never jac.T @ jac itself: NumPy would take BLAS's syrk for that, whose
-        # sums differ in the last bits from the gemm this has always used.
-        jtw = jac.T * (1.0 if ww is None else ww)
-        h = jtw @ jac
-        g = jtw @ res
-        hd = h.diagonal() + 1e-30
-        improved = False
-        for _ in range(10):
-            a = h.copy()
-            a.flat[::5] += lam * hd
-            step = _solve_small(a, -g)
-            c_new, r_new = c + step[:3], r + step[3]
-            d_new, n_new, cost_new = eval_at(c_new, r_new)
-            if cost_new <= cost:
-                improved = True
-                lam = max(lam / 10.0, 1e-12)
-                break
-            lam *= 10.0
-        if not improved:
-            break
-        rel = abs(cost - cost_new) / max(cost, 1e-300)
-        c, r, d, n, cost = c_new, r_new, d_new, n_new, cost_new
-        if rel < tol or math.sqrt(float(step @ step)) < 1e-12 * max(r, 1e-12):
-            break
-    res = n - r
     _sphere_jacobian(jac, *d, n)
-    h = (jac.T * (1.0 if ww is None else ww)) @ jac
+    h = (jac.T * (1.0 if w is None else ww)) @ jac
     dof = max(len(px) - 4, 1)
-    s2 = float((res * res if ww is None else ww * res**2).sum() / dof)
+    s2 = float((res * res if w is None else ww * res**2).sum() / dof)
     try:
         cov = np.linalg.inv(h) * s2
     except np.linalg.LinAlgError:
         cov = np.full((4, 4), np.inf)
     if r < 0:  # the orthogonal-distance problem is symmetric in the sign of R
         r = -r
-    return c, r, res, cov
-
-
-def _solve_small(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """x with a x = b for a small square (K, K) ``a`` and (K,) ``b``: LAPACK's gesv, as
-    ``np.linalg.solve`` calls it (the same numbers), without NumPy's wrapper overhead. Raises
-    ``np.linalg.LinAlgError`` where ``a`` is singular, as ``np.linalg.solve`` does."""
-    _lu, _piv, x, info = _dgesv(a, b)
-    if info != 0:
-        raise np.linalg.LinAlgError("singular matrix")
-    return x
+    return c, float(r), res, cov
 
 
 def refine_sphere(

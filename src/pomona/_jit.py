@@ -1,0 +1,59 @@
+"""Compiled inner loops: :func:`njit` is numba's ``njit`` with the project's settings.
+
+The few loops that run per point or per iteration on every fruit of every frame (the OPTICS
+ordering, the Levenberg-Marquardt steps of the sphere and outline fits) are compiled: in NumPy
+their cost is the per-call overhead of many small array operations, not arithmetic. Compiled code
+is cached on disk (numba's ``cache=True``), so only the first run after an install compiles it
+(seconds). ``NUMBA_DISABLE_JIT=1`` runs the same functions as plain Python (for debugging).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["njit", "solve_small"]
+
+
+def njit(fn):
+    """``numba.njit`` with on-disk caching and without the GIL (a pure function of arrays)."""
+    return numba.njit(cache=True, nogil=True)(fn)
+
+
+@njit
+def solve_small(a, b):
+    """``(x, ok)``: the solution of ``a x = b`` for a small (K, K) ``a`` and (K,) ``b`` by
+    Gaussian elimination with partial pivoting (``a`` and ``b`` are left as they are); ``ok`` is
+    False, and ``x`` meaningless, where ``a`` is singular to working precision."""
+    k = a.shape[0]
+    m = a.copy()
+    x = b.copy()
+    scale = 0.0
+    for i in range(k):
+        for j in range(k):
+            scale = max(scale, abs(m[i, j]))
+    if not scale > 0.0 or not np.isfinite(scale):
+        return x, False
+    for col in range(k):
+        piv = col
+        for i in range(col + 1, k):
+            if abs(m[i, col]) > abs(m[piv, col]):
+                piv = i
+        if abs(m[piv, col]) <= 1e-300 * scale:
+            return x, False
+        if piv != col:
+            for j in range(k):
+                m[col, j], m[piv, j] = m[piv, j], m[col, j]
+            x[col], x[piv] = x[piv], x[col]
+        for i in range(col + 1, k):
+            f = m[i, col] / m[col, col]
+            if f != 0.0:
+                for j in range(col, k):
+                    m[i, j] -= f * m[col, j]
+                x[i] -= f * x[col]
+    for i in range(k - 1, -1, -1):
+        s = x[i]
+        for j in range(i + 1, k):
+            s -= m[i, j] * x[j]
+        x[i] = s / m[i, i]
+    return x, True
