@@ -24,12 +24,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pomona._jit import njit, solve_small
 from pomona._rng import RngLike, as_rng
 from pomona.errors import FitError, InputError
 from pomona.fit.sphere import (
     SphereFit,
     _check_not_flat,
-    _geometric,
+    _lm_sphere,
+    _sphere_covariance,
     _std_from_cov,
     as_points,
     distances,
@@ -145,36 +147,72 @@ def voxel_downsample(p: np.ndarray, resolution: float) -> tuple[np.ndarray, np.n
     return cent, inverse, counts
 
 
-def _solve_samples(s: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Spheres through batches of 4 points.
+@njit
+def _best_sample(s, ss, idx, t, lo, hi, bound):
+    """The sphere of least MSAC cost (``sum min(r^2, t^2)`` over the M points ``s`` (M, 3),
+    squared norms ``ss``) among those through the B samples ``idx`` (B, 4) of four distinct
+    points, if below ``bound`` (a sample's scoring stops once it is not): ``(cost, centre (3,),
+    radius)``, or ``(bound, ...)`` where none is valid and better. A sample is degenerate when
+    its tetrahedron is flat (``|det| / prod |q_i|`` below 1e-6); spheres with radii outside
+    [``lo``, ``hi``] are rejected before scoring. The first of equal costs wins."""
+    best = bound
+    best_c = np.zeros(3)
+    best_r = 0.0
+    q = np.empty((3, 3))
+    rhs = np.empty(3)
+    t2 = t * t
+    for k in range(idx.shape[0]):
+        i0, i1, i2, i3 = idx[k, 0], idx[k, 1], idx[k, 2], idx[k, 3]
+        if i0 == i1 or i0 == i2 or i0 == i3 or i1 == i2 or i1 == i3 or i2 == i3:  # noqa: SIM109
+            continue
+        norms = 1.0
+        for j, ij in enumerate((i1, i2, i3)):
+            for d in range(3):
+                q[j, d] = s[ij, d] - s[i0, d]
+            # |q_j - c|^2 = |c|^2  <=>  q_j . c = |q_j|^2 / 2
+            rhs[j] = 0.5 * (q[j, 0] ** 2 + q[j, 1] ** 2 + q[j, 2] ** 2)
+            norms *= math.sqrt(rhs[j] * 2.0)
+        det = (
+            q[0, 0] * (q[1, 1] * q[2, 2] - q[1, 2] * q[2, 1])
+            - q[0, 1] * (q[1, 0] * q[2, 2] - q[1, 2] * q[2, 0])
+            + q[0, 2] * (q[1, 0] * q[2, 1] - q[1, 1] * q[2, 0])
+        )
+        if not abs(det) > 1e-6 * norms:
+            continue
+        c, ok = solve_small(q, rhs)
+        radius = math.sqrt(c[0] ** 2 + c[1] ** 2 + c[2] ** 2)
+        if not ok or not np.isfinite(radius) or radius < lo or radius > hi:
+            continue
+        cx, cy, cz = s[i0, 0] + c[0], s[i0, 1] + c[1], s[i0, 2] + c[2]
+        cc = cx * cx + cy * cy + cz * cz
+        cost = 0.0
+        for m in range(s.shape[0]):
+            d2 = ss[m] - 2.0 * (cx * s[m, 0] + cy * s[m, 1] + cz * s[m, 2]) + cc
+            res = abs(math.sqrt(max(d2, 0.0)) - radius)
+            cost += min(res * res, t2)
+            if cost >= best:
+                break
+        if cost < best:
+            best, best_r = cost, radius
+            best_c[0], best_c[1], best_c[2] = cx, cy, cz
+    return best, best_c, best_r
 
-    Args:
-        s: (M, 3) points; idx: (B, 4) int indices into ``s``.
 
-    Returns:
-        centers (B, 3), radii (B,), valid (B,) bool (False for degenerate samples).
-    """
-    p0 = s[idx[:, 0]]
-    q = s[idx[:, 1:]] - p0[:, None, :]  # (B, 3, 3)
-    rhs = 0.5 * (q**2).sum(axis=2)  # |q_i - c|^2 = |c|^2  <=>  q_i . c = |q_i|^2 / 2
-    det = np.linalg.det(q)
-    norms = np.sqrt(rhs * 2.0).prod(axis=1)
-    valid = np.abs(det) > 1e-6 * norms  # |det| / prod |q_i| is the tetrahedron's "flatness"
-    q[~valid] = np.eye(3)
-    c = np.linalg.solve(q, rhs[..., None])[..., 0]
-    radii = np.linalg.norm(c, axis=1)
-    valid &= np.isfinite(radii)
-    return p0 + c, radii, valid
+@njit
+def _abs_distances(s, c, r):
+    """(M,) ``||p - c| - r|`` of the points ``s`` (M, 3)."""
+    out = np.empty(s.shape[0])
+    for m in range(s.shape[0]):
+        dx, dy, dz = s[m, 0] - c[0], s[m, 1] - c[1], s[m, 2] - c[2]
+        out[m] = abs(math.sqrt(dx * dx + dy * dy + dz * dz) - r)
+    return out
 
 
-def _abs_residuals(s: np.ndarray, ss: np.ndarray, centers: np.ndarray, radii: np.ndarray):
-    """(B, M) absolute orthogonal distances of M points ``s`` (squared norms ss) to B spheres."""
-    d2 = ss[None, :] - 2.0 * (centers @ s.T) + (centers**2).sum(axis=1)[:, None]
-    return np.abs(np.sqrt(np.clip(d2, 0.0, None)) - radii[:, None])
-
-
-def _msac_cost(res: np.ndarray, t: float) -> np.ndarray:
-    return np.minimum(res * res, t * t).sum(axis=-1)
+@njit
+def _msac(s, c, r, t):
+    """MSAC cost ``sum min(r^2, t^2)`` of the points ``s`` (M, 3) about a sphere."""
+    res = _abs_distances(s, c, r)
+    return np.minimum(res * res, t * t).sum()
 
 
 def _needed_iterations(w: float, confidence: float, cap: int) -> int:
@@ -188,25 +226,20 @@ def _needed_iterations(w: float, confidence: float, cap: int) -> int:
     return min(cap, max(1, math.ceil(math.log1p(-confidence) / denom)))
 
 
-def _local_optimise(
-    s: np.ndarray,
-    center: np.ndarray,
-    radius: float,
-    cost: float,
-    t: float,
-    bounds: tuple[float, float] | None,
-) -> tuple[np.ndarray, float, float]:
-    """LO step: re-fit on inliers at thresholds 3t, 2t, t, t; keep each re-fit that lowers cost."""
+@njit
+def _local_optimise(s, center, radius, cost, t, lo, hi):
+    """LO step: re-fit on inliers at thresholds 3t, 2t, t, t; keep each re-fit that lowers the
+    MSAC cost and keeps the radius in [``lo``, ``hi``]. Returns (centre, radius, cost)."""
+    no_weights = np.empty(0)
     for mult in (3.0, 2.0, 1.0, 1.0):
-        res = np.abs(distances(s, center) - radius)
-        inl = res < mult * t
+        inl = _abs_distances(s, center, radius) < mult * t
         if np.count_nonzero(inl) < 5:
             break
-        c_new, r_new, _, _ = _geometric(s[inl], center, radius, max_iter=8, tol=1e-10)
-        if bounds is not None and not bounds[0] <= r_new <= bounds[1]:
+        c_new, r_new = _lm_sphere(s[inl], no_weights, center.copy(), radius, 8, 1e-10)
+        r_new = abs(r_new)
+        if not lo <= r_new <= hi:
             continue
-        new_res = np.abs(distances(s, c_new) - r_new)
-        new_cost = float(_msac_cost(new_res, t))
+        new_cost = _msac(s, c_new, r_new, t)
         if new_cost < cost:
             center, radius, cost = c_new, r_new, new_cost
     return center, radius, cost
@@ -248,6 +281,7 @@ def fit_sphere_ransac(
     else:
         s, inverse, counts = p, np.arange(n), np.ones(n, dtype=np.int64)
     ss = (s**2).sum(axis=1)
+    lo, hi = (-math.inf, math.inf) if bounds is None else bounds
 
     best_c: np.ndarray | None = None
     best_r = 0.0
@@ -260,25 +294,15 @@ def fit_sphere_ransac(
         b = max(b, min(16, params.max_iterations - drawn))
         drawn += b
         idx = inverse[rng.integers(0, n, size=(b, 4))]
-        srt = np.sort(idx, axis=1)
-        distinct = (srt[:, 1:] != srt[:, :-1]).all(axis=1)
-        centers, radii, valid = _solve_samples(s, idx)
-        valid &= distinct
-        if bounds is not None:
-            valid &= (radii >= bounds[0]) & (radii <= bounds[1])
-        if not valid.any():
+        cost, c, r = _best_sample(s, ss, idx, t, lo, hi, best_cost)
+        if cost >= best_cost:
             continue
-        centers, radii = centers[valid], radii[valid]
-        costs = _msac_cost(_abs_residuals(s, ss, centers, radii), t)
-        k = int(np.argmin(costs))
-        if costs[k] >= best_cost:
-            continue
-        c, r, cost = centers[k], float(radii[k]), float(costs[k])
         if params.local_optimisation:
-            c, r, cost = _local_optimise(s, c, r, cost, t, bounds)
+            c, r, cost = _local_optimise(s, c, r, cost, t, lo, hi)
         best_c, best_r, best_cost = c, r, cost
-        res = np.abs(distances(s, c) - r)
-        w = counts[res < t].sum() / n  # inlier probability under the sampling distribution
+        w = (
+            counts[_abs_distances(s, c, r) < t].sum() / n
+        )  # inlier probability under the sampling distribution
         needed = _needed_iterations(float(w), params.confidence, params.max_iterations)
 
     need = params.support_needed(n)
@@ -323,20 +347,35 @@ def _final_refine(
 
     Returns center, radius, inliers (N,) bool, inlier residuals and the (4, 4) covariance.
     """
-    c, r = np.asarray(center, float), float(radius)
-    inl = np.abs(distances(p, c) - r) < t
+    lo, hi = (-math.inf, math.inf) if bounds is None else bounds
+    p = np.ascontiguousarray(p, dtype=np.float64)
+    c, r, fitted, inl = _refine_rounds(
+        p, np.array(center, dtype=np.float64), float(radius), t, lo, hi, rounds
+    )
     cov = np.full((4, 4), np.inf)
-    res_in = np.zeros(0)
+    if fitted is not None:
+        _res, cov = _sphere_covariance(p[fitted], c, r)
+    res_in = distances(p[inl], c) - r
+    return c, r, inl, res_in, cov
+
+
+@njit
+def _refine_rounds(p, c, r, t, lo, hi, rounds):
+    """The loop of :func:`_final_refine`: (centre, radius, the inliers of the last accepted
+    refinement or None, the final inliers)."""
+    no_weights = np.empty(0)
+    inl = _abs_distances(p, c, r) < t
+    fitted = None
     for _ in range(rounds):
         if np.count_nonzero(inl) < 5:
             break
-        c_new, r_new, res_new, cov_new = _geometric(p[inl], c, r)
-        if bounds is not None and not bounds[0] <= r_new <= bounds[1]:
+        c_new, r_new = _lm_sphere(p[inl], no_weights, c.copy(), r, 50, 1e-12)
+        r_new = abs(r_new)
+        if not lo <= r_new <= hi:
             break
-        c, r, res_in, cov = c_new, r_new, res_new, cov_new
-        new_inl = np.abs(distances(p, c) - r) < t
+        c, r, fitted = c_new, r_new, inl
+        new_inl = _abs_distances(p, c, r) < t
         if np.array_equal(new_inl, inl):
             break
         inl = new_inl
-    res_in = distances(p[inl], c) - r
-    return c, r, inl, res_in, cov
+    return c, r, fitted, inl

@@ -240,23 +240,33 @@ def _geometric(
     ww = np.empty(0) if w is None else np.ascontiguousarray(w, dtype=np.float64)
     c = np.array(center, dtype=np.float64)
     c, r = _lm_sphere(p, ww, c, float(radius), max_iter, tol)
-    px, py, pz = p.T
+    res, cov = _sphere_covariance(p, c, r, w)
+    if r < 0:  # the orthogonal-distance problem is symmetric in the sign of R
+        r = -r
+    return c, float(r), res, cov
+
+
+def _sphere_covariance(
+    p: np.ndarray, c: np.ndarray, r: float, w: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals (N,) of (N, 3) points ``p`` about the sphere (``c``, ``r``) and the Gauss-Newton
+    covariance (4, 4) of (cx, cy, cz, R) there, m^2 (inf where singular)."""
+    px, py, pz = np.asarray(p, dtype=np.float64).T
     d = (px - c[0], py - c[1], pz - c[2])
     n = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
     res = n - r
     jac = np.empty((len(px), 4))
     jac[:, 3] = -1.0
     _sphere_jacobian(jac, *d, n)
-    h = (jac.T * (1.0 if w is None else ww)) @ jac
+    ww = 1.0 if w is None else np.asarray(w, dtype=np.float64)
+    h = (jac.T * ww) @ jac
     dof = max(len(px) - 4, 1)
-    s2 = float((res * res if w is None else ww * res**2).sum() / dof)
+    s2 = float((res * res * ww).sum() / dof)
     try:
         cov = np.linalg.inv(h) * s2
     except np.linalg.LinAlgError:
         cov = np.full((4, 4), np.inf)
-    if r < 0:  # the orthogonal-distance problem is symmetric in the sign of R
-        r = -r
-    return c, float(r), res, cov
+    return res, cov
 
 
 def refine_sphere(
