@@ -155,44 +155,53 @@ def _circle_lsq(xy: np.ndarray) -> tuple[np.ndarray, float, float, float]:
     return np.array([cx, cy]), float(r), float(r_std), float(c_std)
 
 
-def _circle_through(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Centres (K, 2) and radii (K,) of the circles through point triplets ``p`` (K, 3, 2)."""
-    a, b, c = p[:, 0], p[:, 1], p[:, 2]
-    d = 2 * (
-        a[:, 0] * (b[:, 1] - c[:, 1])
-        + b[:, 0] * (c[:, 1] - a[:, 1])
-        + c[:, 0] * (a[:, 1] - b[:, 1])
-    )
-    d = np.where(np.abs(d) < 1e-15, np.nan, d)
-    aa, bb, cc = (a * a).sum(1), (b * b).sum(1), (c * c).sum(1)
-    ux = (aa * (b[:, 1] - c[:, 1]) + bb * (c[:, 1] - a[:, 1]) + cc * (a[:, 1] - b[:, 1])) / d
-    uy = (aa * (c[:, 0] - b[:, 0]) + bb * (a[:, 0] - c[:, 0]) + cc * (b[:, 0] - a[:, 0])) / d
-    ctr = np.column_stack([ux, uy])
-    return ctr, np.linalg.norm(a - ctr, axis=1)
+@njit
+def _circle_through(ax, ay, bx, by, cx, cy):
+    """Centre (x, y) and radius of the circle through three points (radius nan if they are
+    collinear)."""
+    d = 2 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+    if abs(d) < 1e-15:
+        return np.nan, np.nan, np.nan
+    aa, bb, cc = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+    ux = (aa * (by - cy) + bb * (cy - ay) + cc * (ay - by)) / d
+    uy = (aa * (cx - bx) + bb * (ax - cx) + cc * (bx - ax)) / d
+    return ux, uy, math.sqrt((ax - ux) ** 2 + (ay - uy) ** 2)
 
 
+@njit
 def _limb_points(xy: np.ndarray, f_px: float, r_max: float, tol_px: float = 1.0) -> np.ndarray:
     """(M,) bool: the outline points on the best circle through triplets spread along the
-    (ordered) outline, scored by points on it minus twice the points outside it (nothing of the
-    fruit lies outside its limb; edges misread as free lie inside it). Deterministic."""
-    m = len(xy)
-    starts = np.arange(0, m, max(1, m // 40))
-    cand = []
+    (ordered) outline (M, 2), scored by points on it minus twice the points outside it (nothing
+    of the fruit lies outside its limb; edges misread as free lie inside it). Deterministic."""
+    m = xy.shape[0]
+    stride = max(1, m // 40)
+    best_score = -(2**62)
+    bu = bv = br = 0.0
+    found = False
     for frac in (1 / 6, 1 / 4, 1 / 3):
         k = max(1, int(m * frac))
-        cand.append(np.stack([starts, (starts + k) % m, (starts + 2 * k) % m], axis=1))
-    trip = np.concatenate(cand)
-    ctr, rad = _circle_through(xy[trip])
-    ok = np.isfinite(rad) & (rad < r_max)
-    if not ok.any():
-        return np.ones(m, dtype=bool)
-    ctr, rad = ctr[ok], rad[ok]
-    dx = xy[None, :, 0] - ctr[:, 0:1]  # (K, M)
-    dy = xy[None, :, 1] - ctr[:, 1:2]
-    res = (np.sqrt(dx * dx + dy * dy) - rad[:, None]) * f_px
-    score = (np.abs(res) < tol_px).sum(1) - 2 * (res > 2 * tol_px).sum(1)
-    best = int(np.argmax(score))
-    return res[best] > -2 * tol_px
+        for i in range(0, m, stride):
+            j, l = (i + k) % m, (i + 2 * k) % m
+            ux, uy, rad = _circle_through(
+                xy[i, 0], xy[i, 1], xy[j, 0], xy[j, 1], xy[l, 0], xy[l, 1]
+            )
+            if not (np.isfinite(rad) and rad < r_max):
+                continue
+            score = 0
+            for q in range(m):
+                res = (math.sqrt((xy[q, 0] - ux) ** 2 + (xy[q, 1] - uy) ** 2) - rad) * f_px
+                if abs(res) < tol_px:
+                    score += 1
+                elif res > 2 * tol_px:
+                    score -= 2
+            if score > best_score:
+                best_score, bu, bv, br, found = score, ux, uy, rad, True
+    out = np.ones(m, np.bool_)
+    if found:
+        for q in range(m):
+            res = (math.sqrt((xy[q, 0] - bu) ** 2 + (xy[q, 1] - bv) ** 2) - br) * f_px
+            out[q] = res > -2 * tol_px
+    return out
 
 
 @njit
