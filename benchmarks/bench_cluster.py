@@ -63,6 +63,9 @@ def main() -> None:
         "| peak MiB ours / sklearn |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
+    # Load the compiled ordering loop (numba's on-disk cache, or its first compilation) before
+    # anything is timed.
+    manifold_optics(touching_fruits(2, n_points=200, rng=0).points, min_samples=MIN_SAMPLES)
     for n in (1000, 2000, 5000):
         sc = touching_fruits(2, n_points=n, rng=1)
         r, t_ours, m_ours = run_ours(sc.points)

@@ -180,6 +180,8 @@ def _ordering_heap(n, indptr, indices, data, core):
     # Reachability distances are max(distance, core) rounded; rounding is monotone and the core
     # distances are rounded already, so the distances can be rounded once, up front.
     data_r = np.around(np.asarray(data, dtype=np.float64), decimals=_DECIMALS)
+    # Every push follows an improvement along one edge, so the edges bound the heap's size.
+    heap_r, heap_q = np.empty(len(indices) + 1), np.empty(len(indices) + 1, np.int64)
     _heap_order(
         np.asarray(indptr, np.int64),
         np.asarray(indices, np.int64),
@@ -188,6 +190,8 @@ def _ordering_heap(n, indptr, indices, data, core):
         reach,
         pred,
         ordering,
+        heap_r,
+        heap_q,
     )
     return ordering, core, reach, pred
 
@@ -199,15 +203,13 @@ def _heap_less(hr, hq, i, j):
 
 
 @njit
-def _heap_order(indptr, indices, data_r, core, reach, pred, ordering):
+def _heap_order(indptr, indices, data_r, core, reach, pred, ordering, hr, hq):
     """The ordering loop of :func:`_ordering_heap`, filling ``reach``, ``pred`` and ``ordering``
     (N,) in place. The unprocessed point of least reachability, ties to the smallest index (as
-    scikit-learn): a binary heap of (reachability, index) with stale entries skipped on the way
-    out (every push follows an improvement of one edge, so the edges bound the heap's size)."""
+    scikit-learn): a binary heap of (reachability, index) in ``hr``, ``hq`` (room for an entry
+    per edge) with stale entries skipped on the way out."""
     n = len(reach)
     processed = np.zeros(n, np.bool_)
-    hr = np.empty(len(indices) + 1)
-    hq = np.empty(len(indices) + 1, np.int64)
     size = 0
     first_unprocessed = 0
     for k in range(n):

@@ -1,13 +1,14 @@
-"""Robust sphere fitting: vectorised RANSAC with MSAC scoring and local optimisation.
+"""Robust sphere fitting: RANSAC with MSAC scoring and local optimisation.
 
 The estimator (after Apple3D's sphere RANSAC, with the usual modern refinements):
 
 1. Optionally downsample the cloud on a voxel grid (``sampling_resolution``): each occupied voxel
    becomes its centroid, so dense patches do not outvote sparse ones and scoring is cheaper.
-2. Draw many minimal samples at once (4 points each, drawn like the input points so that the
-   adaptive iteration count sees the true inlier ratio), solve every sample's sphere in one batched
-   3x3 solve, and drop degenerate samples and spheres outside ``radius_bounds`` before scoring.
-3. Score every surviving sphere with MSAC, the truncated quadratic ``sum min(r^2, t^2)``.
+2. Draw minimal samples in batches (4 points each, drawn like the input points so that the
+   adaptive iteration count sees the true inlier ratio), solve each sample's sphere (a 3x3
+   system), and drop degenerate samples and spheres outside ``radius_bounds`` before scoring.
+3. Score every surviving sphere with MSAC, the truncated quadratic ``sum min(r^2, t^2)``, in a
+   compiled loop (:mod:`pomona._jit`) that stops scoring a sample once it cannot be the best.
 4. Each new best model is locally optimised (LO-RANSAC): re-fit by geometric least squares on its
    inliers at a shrinking threshold (3t, 2t, t), keeping the re-fit while the MSAC cost drops.
 5. Stop when the iteration count reaches ``log(1 - confidence) / log(1 - w^4)`` for the best
@@ -60,7 +61,7 @@ class RansacParams:
         confidence: probability of drawing at least one all-inlier sample, in (0, 1).
         max_iterations: most minimal samples drawn.
         local_optimisation: re-fit each new best model on its inliers (LO-RANSAC).
-        batch_size: samples drawn and solved together per vectorised batch.
+        batch_size: samples drawn together per batch.
     """
 
     max_distance: float = 0.003
