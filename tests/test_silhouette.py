@@ -125,3 +125,5 @@ def test_outline_snapped_to_colour_edges_recovers_a_shrunk_mask():
     assert abs(snapped.tan_radius - exact.tan_radius) * f < 0.25
     with pytest.raises(InputError, match="colour"):
         fit_silhouette(fruit, CAM, depth, color=color[:10])
+    with pytest.raises(InputError, match="occupied"):
+        fit_silhouette(fruit, CAM, depth, occupied=np.zeros((10, 10), bool))

@@ -389,23 +389,75 @@ def _fit_fruit_ellipse(
     return np.array([cx, cy]), math.exp(la), math.exp(la + lk)
 
 
+@njit
 def _outward_normals(cnt: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """(M, 2) unit outward normals of the (M, 2) closed contour ``cnt`` of ``mask`` (from the
     local tangent over +-3 points, robust for non-convex outlines)."""
     h, w = mask.shape
+    m = cnt.shape[0]
     nb = 3
-    prev, nxt = np.roll(cnt, nb, axis=0), np.roll(cnt, -nb, axis=0)
-    tang = (nxt - prev).astype(float)
-    normal = np.column_stack([tang[:, 1], -tang[:, 0]])
-    nrm = np.linalg.norm(normal, axis=1)
-    nrm[nrm == 0] = 1.0
-    normal /= nrm[:, None]
-    # Orient outward: the point two steps along the normal must be outside the mask.
-    test = np.rint(cnt + 2 * normal).astype(int)
-    inside = ((test[:, 0] >= 0) & (test[:, 0] < w) & (test[:, 1] >= 0) & (test[:, 1] < h)) & mask[
-        np.clip(test[:, 1], 0, h - 1), np.clip(test[:, 0], 0, w - 1)
-    ]
-    return -normal if inside.mean() > 0.5 else normal
+    normal = np.empty((m, 2))
+    inside = 0
+    for i in range(m):
+        nx = float(cnt[(i + nb) % m, 1] - cnt[(i - nb) % m, 1])
+        ny = -float(cnt[(i + nb) % m, 0] - cnt[(i - nb) % m, 0])
+        nrm = math.sqrt(nx * nx + ny * ny)
+        if nrm == 0:
+            nrm = 1.0
+        normal[i, 0], normal[i, 1] = nx / nrm, ny / nrm
+        # Orient outward: the point two steps along the normal must be outside the mask.
+        tu = int(np.rint(cnt[i, 0] + 2 * normal[i, 0]))
+        tv = int(np.rint(cnt[i, 1] + 2 * normal[i, 1]))
+        if 0 <= tu < w and 0 <= tv < h and mask[tv, tu]:
+            inside += 1
+    if inside > 0.5 * m:
+        normal = -normal
+    return normal
+
+
+@njit
+def _edge_offsets(lab, points, normals, t, min_contrast, min_shift_px):
+    """The loop of :func:`snap_to_edges` over the (M, 2) points: (M,) offsets, pixels. ``lab``
+    (H, W, 3) float32 L*a*b*, sampled bilinearly (the nearest pixel beyond the border) at the
+    offsets ``t`` (T,) along each normal."""
+    h, w = lab.shape[0], lab.shape[1]
+    m, n_t = points.shape[0], len(t)
+    prof = np.empty((n_t, 3))
+    out = np.full(m, CONTOUR_BIAS_PX)
+    for i in range(m):
+        for j in range(n_t):
+            x = points[i, 0] + t[j] * normals[i, 0]
+            y = points[i, 1] + t[j] * normals[i, 1]
+            x0, y0 = math.floor(x), math.floor(y)
+            fx, fy = x - x0, y - y0
+            c0, c1 = min(max(x0, 0), w - 1), min(max(x0 + 1, 0), w - 1)
+            r0, r1 = min(max(y0, 0), h - 1), min(max(y0 + 1, 0), h - 1)
+            for c in range(3):
+                prof[j, c] = (1 - fy) * ((1 - fx) * lab[r0, c0, c] + fx * lab[r0, c1, c]) + fy * (
+                    (1 - fx) * lab[r1, c0, c] + fx * lab[r1, c1, c]
+                )
+        d0, d1, d2 = prof[0, 0] - prof[-1, 0], prof[0, 1] - prof[-1, 1], prof[0, 2] - prof[-1, 2]
+        c2 = d0 * d0 + d1 * d1 + d2 * d2
+        if math.sqrt(c2) < min_contrast:
+            continue
+        c2 = max(c2, 1e-9)
+        # f: 1 at the fruit's colour, 0 at the background's; the edge is its first 0.5 crossing.
+        f_prev = 1.0
+        for j in range(1, n_t):
+            f = (
+                (prof[j, 0] - prof[-1, 0]) * d0
+                + (prof[j, 1] - prof[-1, 1]) * d1
+                + (prof[j, 2] - prof[-1, 2]) * d2
+            ) / c2
+            if f < 0.5:
+                frac = min(max((f_prev - 0.5) / max(f_prev - f, 1e-9), 0.0), 1.0)
+                off = t[j - 1] + 0.25 * frac
+                # Only outwards, and only beyond the rasterised outline's own error.
+                if off > CONTOUR_BIAS_PX + min_shift_px:
+                    out[i] = off
+                break
+            f_prev = f
+    return out
 
 
 def snap_to_edges(
@@ -435,36 +487,16 @@ def snap_to_edges(
         points: (M, 2) float pixel (u, v) of contour pixels; normals: (M, 2) unit outward.
         color: (H, W, 3) uint8 RGB of the same image.
     """
-    from scipy.ndimage import map_coordinates
-
     lab = cv2.cvtColor(np.ascontiguousarray(color, dtype=np.uint8), cv2.COLOR_RGB2LAB)
-    lab = lab.astype(np.float32)
     t = np.arange(-inside_px, outside_px + 1e-9, 0.25)
-    q = points[:, None, :] + t[None, :, None] * normals[:, None, :]  # (M, T, 2)
-    rows, cols = q[..., 1].ravel(), q[..., 0].ravel()
-    prof = np.stack(
-        [map_coordinates(lab[..., c], [rows, cols], order=1, mode="nearest") for c in range(3)],
-        axis=-1,
-    ).reshape(len(points), len(t), 3)
-    fin, fout = prof[:, 0, :], prof[:, -1, :]
-    d = fin - fout
-    contrast = np.linalg.norm(d, axis=1)
-    # 1 at the fruit's colour, 0 at the background's.
-    f = np.einsum("mtc,mc->mt", prof - fout[:, None, :], d) / np.maximum(contrast**2, 1e-9)[:, None]
-    below = f < 0.5
-    first = np.argmax(below, axis=1)  # first sample nearer the background
-    found = below.any(axis=1) & (first > 0) & (contrast >= min_contrast)
-    k = np.clip(first, 1, len(t) - 1)
-    m = np.arange(len(points))
-    f0, f1 = f[m, k - 1], f[m, k]
-    frac = np.clip((f0 - 0.5) / np.maximum(f0 - f1, 1e-9), 0.0, 1.0)
-    off = t[k - 1] + 0.25 * frac
-    # Only outwards: a mask reaching past the colour edge is already cut by the free-edge rules,
-    # and the limb's own shading moves the half-way crossing inwards.
-    # Within half a pixel of the rasterised outline the mask is taken as right (the crossing's
-    # own error is of that order).
-    short = found & (off > CONTOUR_BIAS_PX + min_shift_px)
-    return np.where(short, off, CONTOUR_BIAS_PX)
+    return _edge_offsets(
+        lab.astype(np.float32),
+        np.ascontiguousarray(points, dtype=float),
+        np.ascontiguousarray(normals, dtype=float),
+        t,
+        float(min_contrast),
+        float(min_shift_px),
+    )
 
 
 def free_edges(
@@ -506,6 +538,10 @@ def _free_edges(
     (the fit snaps along them)."""
     mask = np.asarray(mask, dtype=bool)
     h, w = mask.shape
+    for name, other in (("depth", depth_m), ("occupied", occupied)):
+        # (the compiled probe loop reads them at the mask's pixels, unchecked)
+        if other is not None and np.shape(other) != mask.shape:
+            raise InputError(f"silhouette: {name} {np.shape(other)} and mask {mask.shape} differ")
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         raise FitError("silhouette: the mask is empty")
@@ -527,18 +563,32 @@ def _free_edges(
     z_front = float(np.median(zf))
     radius_m = math.sqrt(mask.sum() / math.pi) * z_front / f_px
     limb = z_front + 0.5 * radius_m
-    for k in probe_px:
-        q = np.rint(cnt + k * normal).astype(int)
-        ok = (q[:, 0] >= 0) & (q[:, 0] < w) & (q[:, 1] >= 0) & (q[:, 1] < h)
-        qu, qv = np.clip(q[:, 0], 0, w - 1), np.clip(q[:, 1], 0, h - 1)
-        zq = depth[qv, qu]
-        valid = ok & np.isfinite(zq) & (zq > 0) & ~mask[qv, qu]
-        free &= ~(valid & (zq < limb))
-        if occupied is not None:
-            # Another fruit just outside and no depth to tell: occluded if it is not behind.
-            other = ok & np.asarray(occupied, bool)[qv, qu] & ~mask[qv, qu]
-            free &= ~(other & ~(np.isfinite(zq) & (zq > 0)))
+    occ = np.zeros((0, 0), np.bool_) if occupied is None else np.asarray(occupied, bool)
+    _probe_outside(cnt, normal, mask, depth, occ, limb, np.asarray(probe_px, np.int64), free)
     return cnt, free, normal
+
+
+@njit
+def _probe_outside(cnt, normal, mask, depth, occupied, limb, probes, free):
+    """The depth rule of :func:`free_edges`: clears ``free`` (M,) where a probe ``k`` pixels out
+    along the normal finds a valid depth nearer than ``limb`` (metres) outside the mask, or
+    (with ``occupied`` (H, W), else a (0, 0) array) another fruit's pixel without depth."""
+    h, w = mask.shape
+    has_occ = occupied.size > 0
+    for i in range(cnt.shape[0]):
+        for k in probes:
+            qu = int(np.rint(cnt[i, 0] + k * normal[i, 0]))
+            qv = int(np.rint(cnt[i, 1] + k * normal[i, 1]))
+            ok = 0 <= qu < w and 0 <= qv < h
+            cu, cv_ = min(max(qu, 0), w - 1), min(max(qv, 0), h - 1)
+            zq = depth[cv_, cu]
+            has = np.isfinite(zq) and zq > 0
+            outside = ok and not mask[cv_, cu]
+            if outside and has and zq < limb:
+                free[i] = False
+            # Another fruit just outside and no depth to tell: occluded if it is not behind.
+            if has_occ and outside and occupied[cv_, cu] and not has:
+                free[i] = False
 
 
 def fit_silhouette(
