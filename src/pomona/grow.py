@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy import ndimage
 
+from pomona._jit import njit
 from pomona.camera import CameraIntrinsics
 from pomona.errors import PomonaError
 from pomona.fit import fit_sphere_ransac
@@ -138,29 +139,53 @@ def _grow_one(win, m, c, r, tol, depth, intrinsics: CameraIntrinsics, claimed, c
     )
     full = np.zeros((nwin[1] - nwin[0], nwin[3] - nwin[2]), bool)
     full[win[0] - nwin[0] : win[1] - nwin[0], win[2] - nwin[2] : win[3] - nwin[2]] = m
-    vv, uu = np.mgrid[nwin[0] : nwin[1], nwin[2] : nwin[3]]
     z = depth[nwin[0] : nwin[1], nwin[2] : nwin[3]]
-    inside = (uu - uc) ** 2 + (vv - vc) ** 2 <= rad * rad
-    cand = inside & ~full & ~claimed[nwin[0] : nwin[1], nwin[2] : nwin[3]] & (z > 0)
-    if not cand.any():
+    free = ~full & ~claimed[nwin[0] : nwin[1], nwin[2] : nwin[3]]
+    k = intrinsics
+    inside, add = _on_sphere(
+        z, free, nwin[0], nwin[2], uc, vc, rad, k.fx, k.fy, k.cx, k.cy, c, float(r), tol
+    )
+    if not add.any():
         return None
-    q = intrinsics.points_at(uu[cand], vv[cand], z[cand])
-    on = np.abs(distances(q, c) - r) < tol
-    on &= distances(q, _ORIGIN) < np.linalg.norm(c)  # the camera-facing half
-    add = np.zeros_like(cand)
-    add[cand] = on
     lab, n = ndimage.label(add | full)
     keep = np.zeros(n + 1, bool)
     keep[np.unique(lab[full])] = True
     if chroma is not None:
-        rest = inside & ~full & ~add & ~claimed[nwin[0] : nwin[1], nwin[2] : nwin[3]]
+        rest = inside & free & ~add
         keep |= _looks_like(lab, n, chroma[nwin[0] : nwin[1], nwin[2] : nwin[3]], full, rest)
     keep[0] = False
     add &= keep[lab]
     if not add.any():
         return None
-    # q holds the candidate pixels' points in row-major order, as add[cand] does.
-    return nwin, full | add, q[add[cand]]
+    vv, uu = np.nonzero(add)
+    added = intrinsics.points_at(uu + nwin[2], vv + nwin[0], z[vv, uu])
+    return nwin, full | add, added
+
+
+@njit
+def _on_sphere(z, free, v0, u0, uc, vc, rad, fx, fy, cx, cy, c, r, tol):
+    """Over a window (its (h, w) depth ``z``, metres, and top-left pixel (``u0``, ``v0``)):
+    ``(inside, add)`` (h, w) bool: the pixels within ``rad`` of (``uc``, ``vc``), and those of
+    them that are ``free``, have depth, and whose point lies within ``tol`` of the sphere
+    (``c`` (3,), ``r``) on its camera-facing half (nearer the camera than its centre)."""
+    h, w = z.shape
+    inside = np.zeros((h, w), np.bool_)
+    add = np.zeros((h, w), np.bool_)
+    dc = math.sqrt(c[0] ** 2 + c[1] ** 2 + c[2] ** 2)
+    for i in range(h):
+        for j in range(w):
+            u, v = u0 + j, v0 + i
+            if (u - uc) ** 2 + (v - vc) ** 2 > rad * rad:
+                continue
+            inside[i, j] = True
+            zz = z[i, j]
+            if not (free[i, j] and zz > 0):
+                continue
+            x, y = (u - cx) / fx * zz, (v - cy) / fy * zz
+            d = math.sqrt((x - c[0]) ** 2 + (y - c[1]) ** 2 + (zz - c[2]) ** 2)
+            if abs(d - r) < tol and math.sqrt(x * x + y * y + zz * zz) < dc:
+                add[i, j] = True
+    return inside, add
 
 
 def _looks_like(lab, n, ab, full, rest) -> np.ndarray:
