@@ -1,0 +1,41 @@
+"""The compiled helpers of pomona._jit."""
+
+import numpy as np
+import pytest
+
+from pomona._jit import solve_small
+
+
+@pytest.mark.parametrize("k", [3, 4, 5])
+def test_solve_small_matches_numpy(k):
+    rng = np.random.default_rng(k)
+    for _ in range(20):
+        a = rng.normal(size=(k, k))
+        b = rng.normal(size=k)
+        x, ok = solve_small(a, b)
+        assert ok
+        np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=1e-10, atol=1e-12)
+    a0, b0 = a.copy(), b.copy()
+    solve_small(a, b)
+    np.testing.assert_array_equal(a, a0)  # inputs left as they are
+    np.testing.assert_array_equal(b, b0)
+
+
+def test_solve_small_needs_pivoting():
+    a = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 2.0]])
+    x, ok = solve_small(a, np.array([1.0, 2.0, 4.0]))
+    assert ok
+    np.testing.assert_allclose(x, [2.0, 1.0, 2.0])
+
+
+@pytest.mark.parametrize(
+    "a",
+    [
+        np.zeros((3, 3)),
+        np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 1.0, 1.0]]),  # rank 2
+        np.full((3, 3), np.nan),
+    ],
+)
+def test_solve_small_reports_singular(a):
+    _, ok = solve_small(a, np.ones(3))
+    assert not ok
