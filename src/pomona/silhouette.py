@@ -286,15 +286,14 @@ def _ellipse_map(pts, x0, scale, mu, sig, stem, theta0, tilt_sigma, f_scale, max
     a = np.empty((5, 5))
     g = np.empty(5)
     for _ in range(max_iter):
-        residuals(x, jac)
-        r_x = r.copy()
+        residuals(x, jac)  # (the steps tried below overwrite r, after it is used here)
         a[:] = 0.0
         g[:] = 0.0
         for i in range(n_res):
-            w = 1.0 / math.sqrt(1.0 + (r_x[i] / f_scale) ** 2) if i < m else 1.0
+            w = 1.0 / math.sqrt(1.0 + (r[i] / f_scale) ** 2) if i < m else 1.0
             for j in range(5):
                 wj = w * jac[i, j]
-                g[j] += wj * r_x[i]
+                g[j] += wj * r[i]
                 for k in range(j, 5):
                     a[j, k] += wj * jac[i, k]
         for j in range(5):
