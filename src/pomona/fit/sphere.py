@@ -146,17 +146,6 @@ def _kasa(p: np.ndarray, w: np.ndarray | None) -> tuple[np.ndarray, float]:
     return mu + c * scale, float(np.sqrt(r2)) * scale
 
 
-def _sphere_jacobian(out: np.ndarray, dx, dy, dz, n: np.ndarray) -> np.ndarray:
-    """Fill ``out`` (N, 4) with the Jacobian of the orthogonal distances ``|p - c| - R`` in
-    (cx, cy, cz, R), from the offsets ``p - c`` (three (N,) arrays) and their norms ``n`` (N,);
-    ``out[:, 3]`` must hold -1 already. Returns ``out``."""
-    neg_n = -np.where(n > 0, n, 1.0)  # d / -n is -(d / n), bit for bit
-    np.divide(dx, neg_n, out=out[:, 0])
-    np.divide(dy, neg_n, out=out[:, 1])
-    np.divide(dz, neg_n, out=out[:, 2])
-    return out
-
-
 @njit
 def _sphere_cost(p, w, c, r):
     """Sum of (weighted) squared orthogonal distances of (N, 3) ``p`` to a sphere; ``w`` (N,)
@@ -175,27 +164,8 @@ def _lm_sphere(p, w, c, r, max_iter, tol):
     the refined (centre, radius). ``p`` (N, 3) points, ``w`` (N,) weights or empty."""
     lam = 1e-3
     cost = _sphere_cost(p, w, c, r)
-    h = np.empty((4, 4))
-    g = np.empty(4)
-    jr = np.empty(4)
     for _ in range(max_iter):
-        h[:] = 0.0
-        g[:] = 0.0
-        for i in range(p.shape[0]):
-            dx, dy, dz = p[i, 0] - c[0], p[i, 1] - c[1], p[i, 2] - c[2]
-            n = math.sqrt(dx * dx + dy * dy + dz * dz)
-            res = n - r
-            nn = n if n > 0 else 1.0
-            jr[0], jr[1], jr[2], jr[3] = -dx / nn, -dy / nn, -dz / nn, -1.0
-            wi = w[i] if w.size else 1.0
-            for a in range(4):
-                wa = wi * jr[a]
-                g[a] += wa * res
-                for b in range(a, 4):
-                    h[a, b] += wa * jr[b]
-        for a in range(4):
-            for b in range(a):
-                h[a, b] = h[b, a]
+        _res, h, g, _sq = _normal_matrix(p, w, c, r)
         improved = False
         for _ in range(10):
             m = h.copy()
@@ -251,22 +221,44 @@ def _sphere_covariance(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Residuals (N,) of (N, 3) points ``p`` about the sphere (``c``, ``r``) and the Gauss-Newton
     covariance (4, 4) of (cx, cy, cz, R) there, m^2 (inf where singular)."""
-    px, py, pz = np.asarray(p, dtype=np.float64).T
-    d = (px - c[0], py - c[1], pz - c[2])
-    n = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-    res = n - r
-    jac = np.empty((len(px), 4))
-    jac[:, 3] = -1.0
-    _sphere_jacobian(jac, *d, n)
-    ww = 1.0 if w is None else np.asarray(w, dtype=np.float64)
-    h = (jac.T * ww) @ jac
-    dof = max(len(px) - 4, 1)
-    s2 = float((res * res * ww).sum() / dof)
+    p = np.ascontiguousarray(p, dtype=np.float64)
+    ww = np.empty(0) if w is None else np.ascontiguousarray(w, dtype=np.float64)
+    res, h, _g, sq = _normal_matrix(p, ww, np.asarray(c, dtype=np.float64), float(r))
+    s2 = sq / max(len(p) - 4, 1)
     try:
         cov = np.linalg.inv(h) * s2
     except np.linalg.LinAlgError:
         cov = np.full((4, 4), np.inf)
     return res, cov
+
+
+@njit
+def _normal_matrix(p, w, c, r):
+    """``(residuals (N,), J^T W J (4, 4), J^T W r (4,), sum of w r^2)`` of the orthogonal
+    distances ``r = |p - c| - R`` of (N, 3) points, ``J`` their Jacobian in (cx, cy, cz, R);
+    ``w`` (N,) weights or empty."""
+    res = np.empty(p.shape[0])
+    h = np.zeros((4, 4))
+    g = np.zeros(4)
+    jr = np.empty(4)
+    sq = 0.0
+    for i in range(p.shape[0]):
+        dx, dy, dz = p[i, 0] - c[0], p[i, 1] - c[1], p[i, 2] - c[2]
+        n = math.sqrt(dx * dx + dy * dy + dz * dz)
+        res[i] = n - r
+        nn = n if n > 0 else 1.0
+        jr[0], jr[1], jr[2], jr[3] = -dx / nn, -dy / nn, -dz / nn, -1.0
+        wi = w[i] if w.size else 1.0
+        sq += wi * res[i] * res[i]
+        for a in range(4):
+            wa = wi * jr[a]
+            g[a] += wa * res[i]
+            for b in range(a, 4):
+                h[a, b] += wa * jr[b]
+    for a in range(4):
+        for b in range(a):
+            h[a, b] = h[b, a]
+    return res, h, g, sq
 
 
 def refine_sphere(
