@@ -1,8 +1,9 @@
 """Compiled inner loops: :func:`njit` is numba's ``njit`` with the project's settings.
 
-The few loops that run per point or per iteration on every fruit of every frame (the OPTICS
-ordering, the Levenberg-Marquardt steps of the sphere and outline fits) are compiled: in NumPy
-their cost is the per-call overhead of many small array operations, not arithmetic. Compiled code
+The loops that run per point or per iteration on every fruit of every frame are compiled (the
+OPTICS ordering, RANSAC's scoring, the Levenberg-Marquardt steps of the sphere and outline fits,
+the outline's edge probes and colour-edge snap, mask growth's scan): in NumPy their cost is the
+per-call overhead of many small array operations on a few hundred points, not arithmetic. Compiled code
 is cached on disk (numba's ``cache=True``), so only the first run after an install compiles it
 (seconds). ``NUMBA_DISABLE_JIT=1`` runs the same functions as plain Python (for debugging).
 """

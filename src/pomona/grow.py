@@ -33,7 +33,6 @@ _MAX_TOLERANCE = 0.015
 # a round grows the mask by at least _REGROW_SHARE.
 _GROW_ROUNDS = 2
 _REGROW_SHARE = 0.1
-_ORIGIN = np.zeros(3)
 
 
 def grow_masks(

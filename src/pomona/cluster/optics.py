@@ -169,11 +169,6 @@ def optics_ordering(
     core[core > max_eps] = np.inf
     np.around(core, decimals=_DECIMALS, out=core)
 
-    return _ordering_heap(n, indptr, indices, data, core)
-
-
-def _ordering_heap(n, indptr, indices, data, core):
-    """OPTICS ordering with a heap of (reachability, index); see :func:`optics_ordering`."""
     reach = np.full(n, np.inf)
     pred = np.full(n, -1, dtype=np.int64)
     ordering = np.empty(n, dtype=np.int64)
@@ -204,7 +199,7 @@ def _heap_less(hr, hq, i, j):
 
 @njit
 def _heap_order(indptr, indices, data_r, core, reach, pred, ordering, hr, hq):
-    """The ordering loop of :func:`_ordering_heap`, filling ``reach``, ``pred`` and ``ordering``
+    """The ordering loop of :func:`optics_ordering`, filling ``reach``, ``pred`` and ``ordering``
     (N,) in place. The unprocessed point of least reachability, ties to the smallest index (as
     scikit-learn): a binary heap of (reachability, index) in ``hr``, ``hq`` (room for an entry
     per edge) with stale entries skipped on the way out."""
