@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pomona._jit import solve_small
+from pomona._jit import median, percentiles, solve_small
 
 
 @pytest.mark.parametrize("k", [3, 4, 5])
@@ -39,3 +39,16 @@ def test_solve_small_needs_pivoting():
 def test_solve_small_reports_singular(a):
     _, ok = solve_small(a, np.ones(3))
     assert not ok
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 10, 11, 256, 257])
+def test_median_and_percentiles_are_numpys(n):
+    rng = np.random.default_rng(n)
+    q = np.array([0.0, 5.0, 37.3, 50.0, 90.0, 100.0])
+    for x in (
+        rng.normal(size=n) * 0.01,
+        np.round(rng.normal(size=n), 1),  # ties
+        rng.normal(size=(n, 3))[:, 2],  # a strided view
+    ):
+        assert median(x) == np.median(x)
+        assert np.array_equal(percentiles(x, q), np.percentile(x, q))

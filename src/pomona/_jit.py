@@ -5,7 +5,8 @@ OPTICS ordering, RANSAC's scoring, the Levenberg-Marquardt steps of the sphere a
 the outline's edge probes and colour-edge snap, mask growth's scan): in NumPy their cost is the
 per-call overhead of many small array operations on a few hundred points, not arithmetic. Compiled code
 is cached on disk (numba's ``cache=True``), so only the first run after an install compiles it
-(seconds). ``NUMBA_DISABLE_JIT=1`` runs the same functions as plain Python (for debugging).
+(seconds). :func:`median` and :func:`percentiles` are NumPy's, without its per-call overhead.
+``NUMBA_DISABLE_JIT=1`` runs the same functions as plain Python (for debugging).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["njit", "solve_small"]
+__all__ = ["median", "njit", "percentiles", "solve_small"]
 
 
 def njit(fn):
@@ -58,3 +59,28 @@ def solve_small(a, b):
             s -= m[i, j] * x[j]
         x[i] = s / m[i, i]
     return x, True
+
+
+@njit
+def median(x):
+    """``np.median`` of a non-empty 1-D float array, the same number at a tenth of the cost
+    (NumPy's per-call overhead dominates on the few hundred values of one fruit)."""
+    return np.median(x)
+
+
+@njit
+def percentiles(x, q):
+    """``np.percentile(x, q)`` (linear interpolation, NumPy's default) of a non-empty 1-D float
+    array for (K,) percentages ``q``, computed as NumPy does (the same numbers)."""
+    s = np.sort(x)
+    n = len(s)
+    out = np.empty(len(q))
+    for k in range(len(q)):
+        idx = (q[k] / 100.0) * (n - 1)
+        lo = min(max(int(np.floor(idx)), 0), n - 1)
+        hi = min(lo + 1, n - 1)
+        t = idx - lo
+        a, b = s[lo], s[hi]
+        # NumPy's _lerp: from the nearer end, so that t = 1 gives b exactly.
+        out[k] = a + (b - a) * t if t < 0.5 else b - (b - a) * (1.0 - t)
+    return out

@@ -49,10 +49,16 @@ def rotation_to_z(direction: np.ndarray) -> np.ndarray:
     x, y, c = (float(e) for e in d)  # c = d . z
     if c < -1.0 + 1e-12:
         return np.diag([1.0, -1.0, -1.0])  # half-turn about x
-    # v = d x z, written out (the same products as np.cross(d, (0, 0, 1)), at a tenth the cost).
-    v = (y * 1.0 - c * 0.0, c * 0.0 - x * 1.0, x * 0.0 - y * 0.0)
-    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+    # Rodrigues' formula I + [v]x + [v]x^2 / (1 + c) with v = d x z = (y, -x, 0), written out
+    # (a few microseconds instead of tens for the NumPy matrix products).
+    k = 1.0 / (1.0 + c)
+    return np.array(
+        [
+            [1.0 - x * x * k, -x * y * k, -x],
+            [-x * y * k, 1.0 - y * y * k, -y],
+            [x, y, 1.0 - (x * x + y * y) * k],
+        ]
+    )
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy import ndimage
 
-from pomona._jit import njit
+from pomona._jit import median, njit
 from pomona.camera import CameraIntrinsics
 from pomona.errors import PomonaError
 from pomona.fit import fit_sphere_ransac
@@ -100,7 +100,7 @@ def grow_masks(
         # The depth's own noise on this fruit (stereo depth is several times noisier than
         # time of flight) widens the tolerance, up to a limit.
         res = distances(sub, c) - r
-        spread = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+        spread = 1.4826 * float(median(np.abs(res - median(res))))
         tol = min(max(cfg.grow_tolerance, _NOISE_FACTOR * spread), _MAX_TOLERANCE)
         for _round in range(_GROW_ROUNDS):
             grown = _grow_one(win, m, c, r, tol, depth, intrinsics, claimed, chroma)

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy import ndimage
 
+from pomona._jit import median, percentiles
 from pomona.camera import CameraIntrinsics
 from pomona.cluster import manifold_optics
 from pomona.errors import PomonaError
@@ -43,6 +44,8 @@ if TYPE_CHECKING:
 # fruits, one mostly hidden, give shares down to about a tenth).
 MIN_SPHERE_SHARE = 0.12
 _ORIGIN = np.zeros(3)
+# The percentiles of a frustum's depths that bound its nearest surface (see should_cluster).
+_LO_HI = np.array([5.0, 90.0])
 
 __all__ = [
     "cluster_frustum",
@@ -138,7 +141,7 @@ def _fruit_clusters(points: np.ndarray, labels: np.ndarray, config: RGBDConfig) 
     groups = [g for g in groups if len(g) >= config.optics_min_samples]
     if not groups:
         return [np.arange(len(points))]
-    dist = [float(np.median(distances(points[g], _ORIGIN))) for g in groups]
+    dist = [float(median(distances(points[g], _ORIGIN))) for g in groups]
     sizes = [len(g) for g in groups]
     big = max(sizes)
     cand = [i for i in range(len(groups)) if sizes[i] >= 0.15 * big]
@@ -170,7 +173,7 @@ def should_cluster(
         return True
     dmax = cfg.sizing.prior.max_diameter
     z = points[near_points(points, cfg), 2]
-    z_lo, z_hi = np.percentile(z, [5, 90])
+    z_lo, z_hi = percentiles(z, _LO_HI)
     if z_hi - z_lo > 0.35 * dmax:  # a second surface at fruit range, behind the first
         return True
     v, u = np.nonzero(mask)
@@ -188,7 +191,7 @@ def near_points(points: np.ndarray, cfg: RGBDConfig) -> np.ndarray:
     what lies farther (the background seen past the mask's edge, flying pixels of a leaf in
     front) is not this fruit."""
     z = points[:, 2]
-    return np.flatnonzero(np.abs(z - np.median(z)) <= 0.5 * cfg.sizing.prior.max_diameter)
+    return np.flatnonzero(np.abs(z - median(z)) <= 0.5 * cfg.sizing.prior.max_diameter)
 
 
 def cluster_frustum(
@@ -238,9 +241,9 @@ def join_parts(
     groups = sorted(groups, key=len, reverse=True)
     out: list[np.ndarray] = []
     for g in groups:
-        zg = float(np.median(points_cam[g, 2]))
+        zg = float(median(points_cam[g, 2]))
         for k, h in enumerate(out):
-            if abs(float(np.median(points_cam[h, 2])) - zg) > cfg.join_depth:
+            if abs(float(median(points_cam[h, 2])) - zg) > cfg.join_depth:
                 continue
             u = np.concatenate([h, g])
             xy = points_cam[u, :2]
@@ -362,7 +365,7 @@ def leftovers(
         if int(sel.sum()) < cfg.min_points:
             continue
         region = lab == k
-        z = float(np.median(frustum.points_cam[sel, 2]))
+        z = float(median(frustum.points_cam[sel, 2]))
         if int(region.sum()) * (z / f_px) ** 2 >= least:
             out.append((region, sel))
     return out

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pomona._jit import njit, solve_small
+from pomona._jit import median, njit, solve_small
 from pomona.camera import CameraIntrinsics
 from pomona.errors import FitError, InputError
 from pomona.frustum import rotation_to_z
@@ -376,7 +376,7 @@ def _fit_fruit_ellipse(
         # flanks that lie inside the circle through its sides).
         old = pts
         res = _ellipse_residuals(xy, x, scale, no_jac) * _EDGE_NOISE_PX  # pixels, < 0 inside
-        spread = 1.4826 * float(np.median(np.abs(res)))
+        spread = 1.4826 * float(median(np.abs(res)))
         keep = res > -max(inner_trim_px, 2.5 * spread)
         if keep.sum() < 12:
             pts = old
@@ -559,7 +559,7 @@ def _free_edges(
     zf = zf[np.isfinite(zf) & (zf > 0)]
     if len(zf) == 0:
         return cnt, free, normal
-    z_front = float(np.median(zf))
+    z_front = float(median(zf))
     radius_m = math.sqrt(mask.sum() / math.pi) * z_front / f_px
     limb = z_front + 0.5 * radius_m
     occ = np.zeros((0, 0), np.bool_) if occupied is None else np.asarray(occupied, bool)
@@ -691,7 +691,7 @@ def fit_silhouette(
             # slop) lie inside the limb, never outside it: drop the points well inside the
             # circle and refit.
             res_px = (_dist2(xy, c) - r) * f_px
-            sig = 1.4826 * float(np.median(np.abs(res_px[use])))
+            sig = 1.4826 * float(median(np.abs(res_px[use])))
             keep = res_px > -max(inner_trim_px, 2.5 * sig)
             if keep.sum() < min_free_px or np.array_equal(keep, use):
                 break

@@ -23,6 +23,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from pomona._jit import median
 from pomona._rng import as_rng
 from pomona.camera import CameraIntrinsics
 from pomona.errors import PomonaError
@@ -189,8 +190,8 @@ def _distance_from_depth(
             return None
     denom = cos_t[core] - np.sqrt(sin_a**2 - sin_t[core] ** 2)
     d_est = dist[core] / denom
-    med = float(np.median(d_est))
-    mad = float(np.median(np.abs(d_est - med))) * 1.4826
+    med = float(median(d_est))
+    mad = float(median(np.abs(d_est - med))) * 1.4826
     return med, mad * math.sqrt(math.pi / 2) / math.sqrt(len(d_est)), int(core.sum())
 
 
@@ -205,7 +206,7 @@ def _depth_gap(points: np.ndarray, center: np.ndarray, radius: float) -> float:
     hit = disc >= 0
     if not hit.any():
         return 0.0
-    return float(np.median(rng_obs[hit] - (b[hit] - np.sqrt(disc[hit]))))
+    return float(median(rng_obs[hit] - (b[hit] - np.sqrt(disc[hit]))))
 
 
 def _confidence(diameter_std: float, diameter: float) -> float:
@@ -216,7 +217,7 @@ def _confidence(diameter_std: float, diameter: float) -> float:
 def _surface_misfit(points: np.ndarray, center: np.ndarray, radius: float) -> float:
     """Median absolute distance (m) of (N, 3) points from a sphere's surface."""
     d = np.abs(distances(points, center) - radius)
-    return float(np.median(d)) if len(d) else math.inf
+    return float(median(d)) if len(d) else math.inf
 
 
 @dataclass(frozen=True)
