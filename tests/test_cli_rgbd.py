@@ -120,6 +120,27 @@ def test_rerun_resumes(synth_seq, rgbd_run, capsys):
     assert rc == 0 and f"{N_FRAMES} done, 0 reused" in stdout
 
 
+def _fruits(out: Path) -> list[dict]:
+    return json.loads((out / "fruits.json").read_text())["fruits"]
+
+
+def test_parallel_and_resumed_runs_give_the_serial_results(synth_seq, rgbd_run, capsys):
+    out, _ = rgbd_run
+    serial = _fruits(out)
+    par = synth_seq.parent / "out_jobs"
+    rc, stdout, _ = _run(capsys, ["rgbd", synth_seq, "--out", par, "--quiet", "--jobs", "2"])
+    assert rc == 0 and f"{N_FRAMES} done, 0 reused" in stdout
+    assert _fruits(par) == serial
+    # A run interrupted after the second frame: the first is done again, alone, and comes out
+    # the same (each frame's random parts are seeded by its index only).
+    (par / "frames" / f"{_names(synth_seq)[0]}.json").unlink()
+    rc, stdout, _ = _run(capsys, ["rgbd", synth_seq, "--out", par, "--quiet"])
+    assert rc == 0 and f"1 done, {N_FRAMES - 1} reused" in stdout
+    assert _fruits(par) == serial
+    rc, _, err = _run(capsys, ["rgbd", synth_seq, "--out", par, "--quiet", "--jobs", "0"])
+    assert rc != 0 and "jobs" in err
+
+
 def _matched_diameter_errors_mm(out: Path, seq: Path) -> list[float]:
     """|estimated - true| diameter of each estimate whose centre is within half a true radius."""
     truth = json.loads((seq / "truth.json").read_text())

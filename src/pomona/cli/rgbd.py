@@ -60,6 +60,13 @@ def register(subparsers) -> None:
     )
     p.add_argument("--redo", action="store_true", help="process frames already done again")
     p.add_argument("--seed", type=int, default=0, help="seed of the random parts (0)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="frames processed at once, each in a process of its own (default 1); the results "
+        "are the same as with 1",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -150,6 +157,7 @@ def run(args: argparse.Namespace) -> int:
             redo=args.redo,
             progress=progress,
             rng_seed=args.seed,
+            jobs=args.jobs,
             title=f"pomona: fruits in {label}",
         )
     finally:

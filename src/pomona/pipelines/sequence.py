@@ -87,6 +87,111 @@ def _write_frame_outputs(out: Path, frame: RGBDFrame, result: FrameResult, recor
         )
 
 
+@dataclass(frozen=True)
+class _Outcome:
+    """What became of one frame: its fruit records (None if it failed, with ``error``), the
+    stage timings (seconds) and its instances without depth."""
+
+    name: str
+    records: list[dict] | None
+    error: str | None = None
+    timings: dict = dataclasses.field(default_factory=dict)
+    no_depth: int = 0
+    reused: bool = False
+
+
+def _previous(path: Path, name: str, options: dict) -> _Outcome | None:
+    """The result of an earlier run of this frame with the same options, if there is one."""
+    if not path.exists():
+        return None
+    try:
+        prev = json.loads(path.read_text())
+        if prev.get("options") != options:
+            log.info("frame %s: earlier result made with other options, processing", name)
+            return None
+        if not isinstance(prev["fruits"], list):
+            raise TypeError("'fruits' is not a list")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        log.warning("frame %s: unreadable previous result, processing again", name)
+        return None
+    log.info("frame %s: done in an earlier run, skipped", name)
+    no_depth = int(prev.get("instances_without_depth", 0))
+    return _Outcome(name, prev["fruits"], no_depth=no_depth, reused=True)
+
+
+def _run_frame(
+    item: RGBDFrameRef | RGBDFrame, seed: int, out: Path, cfg: RGBDConfig, options: dict
+) -> _Outcome:
+    """Process one frame and write its outputs; a failure is an outcome, not an exception.
+
+    The frame's random parts (its segmenter's and the road's) are seeded by ``seed`` alone, so
+    its result does not depend on which frames ran before it or where."""
+    name = item.name
+    try:
+        frame = item.load() if isinstance(item, RGBDFrameRef) else item
+        segmenter = make_segmenter(cfg.segmenter, seed=seed, **cfg.segmenter_options)
+        result = process_frame(
+            frame.color,
+            frame.depth_m,
+            frame.intrinsics,
+            config=cfg,
+            segmenter=segmenter,
+            name=name,
+            rng=seed,
+        )
+    except PomonaError as exc:
+        return _Outcome(name, None, str(exc))
+    except Exception as exc:  # a bug on one frame must not lose the others' results
+        log.debug("frame %s failed", name, exc_info=True)
+        return _Outcome(
+            name, None, f"unexpected {type(exc).__name__}: {exc} (a bug; please report it)"
+        )
+    recs = fruit_records(result)
+    _write_frame_outputs(out, frame, result, recs)
+    write_json_atomic(
+        out / "frames" / f"{name}.json",
+        to_jsonable(
+            {
+                "frame": name,
+                "options": options,
+                "fruits": recs,
+                "instances": result.n_instances,
+                "instances_without_depth": result.n_no_depth,
+                "timings": result.timings,
+            }
+        ),
+    )
+    return _Outcome(name, recs, None, dict(result.timings), result.n_no_depth)
+
+
+def _worker_init() -> None:
+    """A worker process runs OpenCV on its own thread only (the workers are the parallelism)."""
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+def _run_parallel(todo, jobs: int, rng_seed: int, out: Path, cfg: RGBDConfig, options: dict):
+    """``(index, outcome)`` of each ``(index, item)`` of ``todo`` as the frames finish, from
+    ``jobs`` worker processes."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    # "spawn": fresh interpreters, safe beside OpenCV's and numba's threads in this process.
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_worker_init) as pool:
+        futures = {
+            pool.submit(_run_frame, item, rng_seed + i, out, cfg, options): (i, item.name)
+            for i, item in todo
+        }
+        for fut in as_completed(futures):
+            i, name = futures[fut]
+            try:
+                yield i, fut.result()
+            except Exception as exc:  # the worker itself died (killed, out of memory)
+                yield i, _Outcome(name, None, f"worker process failed: {type(exc).__name__}: {exc}")
+
+
 def run_sequence(
     frames: Iterable[RGBDFrameRef | RGBDFrame],
     out_dir: str | Path,
@@ -96,6 +201,7 @@ def run_sequence(
     progress: ProgressFn | None = None,
     n_frames: int | None = None,
     rng_seed: int = 0,
+    jobs: int = 1,
     title: str = "pomona: fruits found",
 ) -> SequenceSummary:
     """Run the RGB-D road on every frame and write the output folder (module docstring).
@@ -105,89 +211,64 @@ def run_sequence(
         out_dir: the output folder.
         config: options of the road.
         redo: process frames again even when a result with the same options exists.
-        progress: called as ``progress(done, total, frame_name)`` after each frame.
+        progress: called as ``progress(done, total, frame_name)`` after each frame (in the order
+            they finish).
         n_frames: the total for ``progress`` when ``frames`` has no length.
         rng_seed: seed of the random parts (K-means samples, RANSAC); frame ``i`` uses
-            ``rng_seed + i``, so a resumed run gives the same results as an uninterrupted one.
+            ``rng_seed + i`` (and a segmenter of its own), so a resumed or parallel run gives the
+            same results as an uninterrupted serial one.
+        jobs: frames processed at once, each in a worker process of its own (1: in this
+            process, one after the other).
     """
     cfg = config or RGBDConfig()
+    if int(jobs) != jobs or jobs < 1:
+        raise InputError(f"jobs must be a positive whole number, got {jobs!r}")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"output {out} exists and is not a folder")
     (out / "frames").mkdir(parents=True, exist_ok=True)
     options = config_dict(cfg)
-    segmenter = make_segmenter(cfg.segmenter, **cfg.segmenter_options)
+    make_segmenter(cfg.segmenter, **cfg.segmenter_options)  # bad options fail here, not per frame
     frames = list(frames)
     total = n_frames or len(frames)
+    outcomes: dict[int, _Outcome] = {}
+    todo = []
+    finished = 0
+    for i, item in enumerate(frames):
+        prev = None if redo else _previous(out / "frames" / f"{item.name}.json", item.name, options)
+        if prev is None:
+            todo.append((i, item))
+            continue
+        outcomes[i] = prev
+        finished += 1
+        if progress:
+            progress(finished, total, item.name)
+    if int(jobs) > 1 and len(todo) > 1:
+        results = _run_parallel(todo, min(int(jobs), len(todo)), rng_seed, out, cfg, options)
+    else:
+        results = ((i, _run_frame(item, rng_seed + i, out, cfg, options)) for i, item in todo)
+    for i, outcome in results:
+        outcomes[i] = outcome
+        if outcome.error is not None:
+            log.warning("frame %s skipped: %s", outcome.name, outcome.error)
+        finished += 1
+        if progress:
+            progress(finished, total, outcome.name)
+
     records: list[dict] = []
     done, reused, failed = [], [], []
     no_depth = 0
     times: dict[str, float] = {}
-    for i, item in enumerate(frames):
-        name = item.name
-        path = out / "frames" / f"{name}.json"
-        if not redo and path.exists():
-            try:
-                prev = json.loads(path.read_text())
-                if prev.get("options") == options:
-                    if not isinstance(prev["fruits"], list):
-                        raise TypeError("'fruits' is not a list")
-                    records += prev["fruits"]
-                    no_depth += int(prev.get("instances_without_depth", 0))
-                    reused.append(name)
-                    log.info("frame %s: done in an earlier run, skipped", name)
-                    if progress:
-                        progress(i + 1, total, name)
-                    continue
-                log.info("frame %s: earlier result made with other options, processing", name)
-            except (OSError, ValueError, KeyError, TypeError, AttributeError):
-                log.warning("frame %s: unreadable previous result, processing again", name)
-        try:
-            frame = item.load() if isinstance(item, RGBDFrameRef) else item
-            result = process_frame(
-                frame.color,
-                frame.depth_m,
-                frame.intrinsics,
-                config=cfg,
-                segmenter=segmenter,
-                name=name,
-                rng=rng_seed + i,
-            )
-        except PomonaError as exc:
-            log.warning("frame %s skipped: %s", name, exc)
-            failed.append((name, str(exc)))
-            if progress:
-                progress(i + 1, total, name)
+    for i in sorted(outcomes):
+        o = outcomes[i]
+        if o.records is None:
+            failed.append((o.name, o.error))
             continue
-        except Exception as exc:  # a bug on one frame must not lose the others' results
-            msg = f"unexpected {type(exc).__name__}: {exc} (a bug; please report it)"
-            log.warning("frame %s skipped: %s", name, msg, exc_info=log.isEnabledFor(logging.DEBUG))
-            failed.append((name, msg))
-            if progress:
-                progress(i + 1, total, name)
-            continue
-        recs = fruit_records(result)
-        _write_frame_outputs(out, frame, result, recs)
-        write_json_atomic(
-            path,
-            to_jsonable(
-                {
-                    "frame": name,
-                    "options": options,
-                    "fruits": recs,
-                    "instances": result.n_instances,
-                    "instances_without_depth": result.n_no_depth,
-                    "timings": result.timings,
-                }
-            ),
-        )
-        for k, v in result.timings.items():
+        (reused if o.reused else done).append(o.name)
+        records += o.records
+        no_depth += o.no_depth
+        for k, v in o.timings.items():
             times[k] = times.get(k, 0.0) + v
-        records += recs
-        no_depth += result.n_no_depth
-        done.append(name)
-        if progress:
-            progress(i + 1, total, name)
     failed_doc = [{"frame": n, "error": e} for n, e in failed]
     extra = {"failed_frames": failed_doc, "instances_without_depth": no_depth}
     write_results(out, records, options=options, extra=extra)

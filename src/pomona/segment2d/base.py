@@ -6,6 +6,7 @@ Every segmenter (the colour K-means one here, a learned RGB-D Mask R-CNN later) 
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
@@ -172,17 +173,27 @@ def available_segmenters() -> list[str]:
     return sorted(_REGISTRY)
 
 
+def _takes_rng(factory: Callable) -> bool:
+    """Whether ``factory`` has a parameter named ``rng``."""
+    try:
+        return "rng" in inspect.signature(factory).parameters
+    except (TypeError, ValueError):  # no signature (a builtin)
+        return False
+
+
 def _ensure_builtin() -> None:
     if "color" not in _REGISTRY:
         from pomona.segment2d import color  # noqa: F401 - registers "color"
 
 
-def make_segmenter(name: str, **options) -> Segmenter:
+def make_segmenter(name: str, *, seed: int | None = None, **options) -> Segmenter:
     """Build a segmenter by name.
 
     Args:
         name: ``"color"`` (L*a*b* K-means, :class:`pomona.segment2d.color.ColorSegmenter`) or a
             name registered with :func:`register_segmenter`.
+        seed: seeds the segmenter's random parts where its factory takes an ``rng`` (the colour
+            segmenter's K-means) and ``options`` give none; ignored by factories without one.
         **options: passed to the segmenter's factory (for ``"color"``: the fields of
             :class:`~pomona.segment2d.color.ColorSegmenterConfig`, or ``config=`` one, and ``rng``).
 
@@ -192,7 +203,10 @@ def make_segmenter(name: str, **options) -> Segmenter:
     _ensure_builtin()
     if name not in _REGISTRY:
         raise InputError(f"unknown segmenter {name!r}; available: {', '.join(sorted(_REGISTRY))}")
+    factory = _REGISTRY[name]
+    if seed is not None and "rng" not in options and _takes_rng(factory):
+        options = {**options, "rng": seed}
     try:
-        return _REGISTRY[name](**options)
+        return factory(**options)
     except TypeError as exc:
         raise InputError(f"segmenter {name!r}: bad options {sorted(options)}: {exc}") from exc
