@@ -74,6 +74,26 @@ def best_ious(instances: list[Instance], truths: list[np.ndarray]) -> np.ndarray
     return iou.max(axis=0)
 
 
+def test_seed_reaches_factories_that_take_rng(monkeypatch):
+    from pomona.segment2d import base
+
+    class Fixed:
+        def segment(self, color, depth_m=None):
+            return []
+
+    monkeypatch.setitem(base._REGISTRY, "fixed-test", lambda: Fixed())
+    assert isinstance(make_segmenter("fixed-test", seed=3), Fixed)  # no rng: seed ignored
+    img = np.random.default_rng(0).integers(0, 255, (40, 50, 3), dtype=np.uint8)
+    draws = [make_segmenter("color", seed=s)._rng.integers(1 << 30) for s in (1, 1, 2)]
+    assert draws[0] == draws[1] != draws[2]
+    explicit = make_segmenter("color", seed=1, rng=5)._rng.integers(1 << 30)
+    assert explicit == make_segmenter("color", rng=5)._rng.integers(1 << 30)  # rng= wins
+    one, two = (make_segmenter("color", seed=1).segment(img) for _ in range(2))
+    assert len(one) == len(two) and all(
+        np.array_equal(a.mask, b.mask) for a, b in zip(one, two, strict=True)
+    )
+
+
 def test_protocol_and_registry():
     seg = make_segmenter("color", fruit_color="red")
     assert isinstance(seg, Segmenter)
