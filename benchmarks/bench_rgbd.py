@@ -21,6 +21,9 @@ the frustums the road clusters (see ``bench_cluster.py`` for 1,000-5,000-point f
 memory: tracemalloc over one 1920x1080 frame.
 
 Run: .venv/bin/python benchmarks/bench_rgbd.py [--quick] [--seed-offset 500] [--repeats 3]
+     [--maskrcnn MODEL_PT]
+
+``--maskrcnn`` adds the road with a trained Mask R-CNN (``pomona train``) as its 2D stage.
 
 ``--seed-offset 500`` is the held-out set of RESULTS.md: the same kinds of scenes, other trees.
 ``--repeats 3`` reruns the colour road with other random streams: the radius RMSE moves by about
@@ -102,16 +105,18 @@ def run_set(
     config: road.RGBDConfig,
     z_out: list | None = None,
     rng_offset: int = 0,
+    learned=None,
 ):
     """(predictions, truths, per-frame timings, frustums clustered) of one set; with ``z_out``,
     appends (diameter error) / (stated std) of each fruit whose mask matches a truth (IoU >=
-    0.5 with the truth most of its pixels show). Frame ``i`` runs with ``rng=i + rng_offset``."""
+    0.5 with the truth most of its pixels show). Frame ``i`` runs with ``rng=i + rng_offset``.
+    ``segmenter`` "maskrcnn" uses the segmenter object ``learned``."""
     names, truths, _ = read_truth(folder / "truth.json")
     preds, times, clustered = [], [], []
     oracle = TruthMasks()
     for i, ref in enumerate(read_rgbd_sequence(folder)):
         fr = ref.load()
-        seg = None
+        seg = learned if segmenter == "maskrcnn" else None
         if segmenter == "truth":
             oracle.ids = cv2.imread(str(folder / "instances" / f"{ref.name}.png"), -1)
             seg = oracle
@@ -269,6 +274,12 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="2 frames per set (a smoke run)")
     ap.add_argument(
+        "--maskrcnn",
+        metavar="MODEL_PT",
+        default=None,
+        help="also run the road with this trained Mask R-CNN (`pomona train`) as its segmenter",
+    )
+    ap.add_argument(
         "--seed-offset",
         type=int,
         default=0,
@@ -313,15 +324,23 @@ def main() -> None:
             sizing=dataclasses.replace(config.sizing, use_silhouette=False, population_prior=False),
         )
         # (diameter error) / (stated std) of matched fruits, our sizing, per segmenter.
-        z: dict[str, list[float]] = {"color": [], "truth": []}
-        for seg, cfg in (("color", config), ("truth", config), ("paper", paper)):
+        z: dict[str, list[float]] = {"color": [], "truth": [], "maskrcnn": []}
+        runs = [("color", config), ("truth", config), ("paper", paper)]
+        learned = None
+        if args.maskrcnn:
+            from pomona.segment2d.maskrcnn import MaskRCNNSegmenter
+
+            learned = MaskRCNNSegmenter(args.maskrcnn, threads=1)
+            runs.insert(1, ("maskrcnn", config))
+        for seg, cfg in runs:
             allp, allt = [], []
             for name, folder in sets:
                 p, t, times, cl = run_set(
                     folder,
-                    "color" if seg == "color" else "truth",
+                    "truth" if seg == "paper" else seg,
                     cfg,
                     z.get(seg),
+                    learned=learned,
                 )
                 allp += p
                 allt += t
@@ -406,8 +425,21 @@ def main() -> None:
             f"  centre MAE <= 3 mm: {verdict(c.center_mae_mm <= 3.0)} "
             f"({c.center_mae_mm:.2f} mm; truth masks {t.center_mae_mm:.2f} mm)"
         )
-        for seg, label in (("truth", "true masks"), ("color", "the colour road")):
+        if "maskrcnn" in results:
+            k = results["maskrcnn"]
+            g = k.overall
+            print(
+                f"  the road with the Mask R-CNN: F1 {g.f1:.3f}, radius RMSE {g.radius_rmse_mm:.2f}"
+                f" mm, centre MAE {g.center_mae_mm:.2f} mm, split {k.split_rate:.3f}"
+            )
+        for seg, label in (
+            ("truth", "true masks"),
+            ("color", "the colour road"),
+            ("maskrcnn", "the Mask R-CNN road"),
+        ):
             zs = np.asarray(z[seg])
+            if not len(zs):
+                continue
             print(
                 f"  (uncertainty) diameter error / stated std on {label}: RMS "
                 f"{np.sqrt(np.mean(zs**2)):.2f}, {np.mean(np.abs(zs) < 2):.0%} within 2 std "

@@ -33,7 +33,12 @@ def register(subparsers) -> None:
         default=None,
         help="depth units per metre (default: intrinsics.json's depth_scale, else 1000)",
     )
-    p.add_argument("--segmenter", default="color", help="2D segmenter (default: color)")
+    p.add_argument(
+        "--segmenter",
+        default="color",
+        help="2D segmenter: color (default) or maskrcnn (a model from 'pomona train', --weights)",
+    )
+    p.add_argument("--weights", default=None, help="the maskrcnn segmenter's model.pt")
     p.add_argument(
         "--fruit-color",
         choices=["auto", "red", "yellow"],
@@ -80,7 +85,15 @@ def build_config(args: argparse.Namespace):
     if not 0 < lo < hi:
         raise InputError(f"--diameter-range-mm needs 0 < MIN < MAX, got {lo} {hi}")
     seg_opts = {}
+    if args.segmenter == "maskrcnn":
+        if not args.weights:
+            raise InputError("--segmenter maskrcnn needs --weights MODEL.pt (from 'pomona train')")
+        seg_opts["weights"] = str(args.weights)
+    elif args.weights:
+        raise InputError("--weights is for --segmenter maskrcnn")
     if args.fruit_color:
+        if args.segmenter != "color":
+            raise InputError("--fruit-color is an option of the color segmenter")
         seg_opts["fruit_color"] = args.fruit_color
     return RGBDConfig(
         segmenter=args.segmenter,

@@ -109,6 +109,19 @@ def _read_depth_raw(path: Path) -> np.ndarray:
     return d
 
 
+def read_color(path: str | Path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of a PNG/JPEG; InputError if missing or unreadable."""
+    return _read_color(Path(path))
+
+
+def read_depth(path: str | Path, depth_scale: float = 1000.0) -> np.ndarray:
+    """(H, W) float32 metres of a depth image (16-bit PNG/TIFF or NPY, ``depth_scale`` units per
+    metre), 0 where missing; InputError if missing or unreadable. No plausibility check (see
+    :func:`read_rgbd_frame` for one)."""
+    raw = _read_depth_raw(Path(path)).astype(np.float64) / check_depth_scale(depth_scale)
+    return np.where(np.isfinite(raw) & (raw > 0), raw, 0.0).astype(np.float32)
+
+
 # Depth units in use: metres, millimetres, 1/4 mm (RealSense at depth_units 0.00025), 1/5 mm (TUM).
 COMMON_DEPTH_SCALES = {1.0: "metres", 1000.0: "millimetres", 4000.0: "1/4 mm", 5000.0: "1/5 mm"}
 
@@ -391,6 +404,8 @@ __all__ = [
     "RGBDFrameRef",
     "RGBDSequence",
     "check_depth_scale",
+    "read_color",
+    "read_depth",
     "read_rgbd_frame",
     "read_rgbd_sequence",
     "write_color_png",

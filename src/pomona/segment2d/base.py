@@ -1,6 +1,7 @@
 """The 2D segmenter interface: one :class:`Instance` per fruit found in a colour (+ depth) image.
 
-Every segmenter (the colour K-means one here, a learned RGB-D Mask R-CNN later) implements
+Every segmenter (the colour K-means one, :mod:`pomona.segment2d.color`, and the learned RGB-D
+Mask R-CNN, :mod:`pomona.segment2d.maskrcnn`) implements
 :class:`Segmenter`; :func:`make_segmenter` builds one by name from a registry.
 """
 
@@ -184,6 +185,8 @@ def _takes_rng(factory: Callable) -> bool:
 def _ensure_builtin() -> None:
     if "color" not in _REGISTRY:
         from pomona.segment2d import color  # noqa: F401 - registers "color"
+    if "maskrcnn" not in _REGISTRY:
+        from pomona.segment2d import maskrcnn  # noqa: F401 - registers "maskrcnn" (torch lazily)
 
 
 def make_segmenter(name: str, *, seed: int | None = None, **options) -> Segmenter:
