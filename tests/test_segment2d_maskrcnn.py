@@ -85,7 +85,9 @@ def trained(tmp_path_factory):
     cfg = TrainConfig(
         iterations=60, batch=2, crop=SIDE, lr=0.01, warmup=10, checkpoint_every=30, threads=2
     )
-    path = train_maskrcnn(load_samples([root / "seq"]), root / "model", model_config=TINY, config=cfg)
+    path = train_maskrcnn(
+        load_samples([root / "seq"]), root / "model", model_config=TINY, config=cfg
+    )
     return root, path, frames
 
 
