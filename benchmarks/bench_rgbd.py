@@ -110,13 +110,13 @@ def run_set(
     """(predictions, truths, per-frame timings, frustums clustered) of one set; with ``z_out``,
     appends (diameter error) / (stated std) of each fruit whose mask matches a truth (IoU >=
     0.5 with the truth most of its pixels show). Frame ``i`` runs with ``rng=i + rng_offset``.
-    ``segmenter`` "maskrcnn" uses the segmenter object ``learned``."""
+    Other segmenter names use the segmenter object ``learned``."""
     names, truths, _ = read_truth(folder / "truth.json")
     preds, times, clustered = [], [], []
     oracle = TruthMasks()
     for i, ref in enumerate(read_rgbd_sequence(folder)):
         fr = ref.load()
-        seg = learned if segmenter == "maskrcnn" else None
+        seg = learned if segmenter not in ("color", "truth") else None
         if segmenter == "truth":
             oracle.ids = cv2.imread(str(folder / "instances" / f"{ref.name}.png"), -1)
             seg = oracle
@@ -230,7 +230,7 @@ def rng_spread(sets, config, repeats: int, first) -> str:
             allp += p
             allt += t
         m = evaluate_fruits(allp, allt)
-        print(f"{'ALL, rng +' + str(1000 * k):<19} {'color':<9} {fmt(m)}")
+        print(f"{'ALL, rng +' + str(1000 * k):<19} {'color':<14} {fmt(m)}")
         rows.append(m.overall)
     keys = ("f1", "radius_rmse_mm", "center_mae_mm")
     arr = np.array([[getattr(g, k) for k in keys] for g in rows])
@@ -277,7 +277,8 @@ def main() -> None:
         "--maskrcnn",
         metavar="MODEL_PT",
         default=None,
-        help="also run the road with this trained Mask R-CNN (`pomona train`) as its segmenter",
+        help="also run the road with this trained Mask R-CNN (`pomona train`) as its segmenter, "
+        "alone and combined with the colour segmenter",
     )
     ap.add_argument(
         "--seed-offset",
@@ -307,7 +308,7 @@ def main() -> None:
         road.process_frame(fr.color, fr.depth_m, fr.intrinsics, config=config, rng=0)
 
         head = (
-            f"{'set':<19} {'segmenter':<9} {'truths':>5} {'P':>6} {'R':>6} {'F1':>6} {'AP':>6} "
+            f"{'set':<19} {'segmenter':<14} {'truths':>5} {'P':>6} {'R':>6} {'F1':>6} {'AP':>6} "
             f"{'rRMSE mm':>8} {'r bias':>7} {'R2':>6} {'cMAE mm':>8}  split"
         )
         results = {}
@@ -324,14 +325,15 @@ def main() -> None:
             sizing=dataclasses.replace(config.sizing, use_silhouette=False, population_prior=False),
         )
         # (diameter error) / (stated std) of matched fruits, our sizing, per segmenter.
-        z: dict[str, list[float]] = {"color": [], "truth": [], "maskrcnn": []}
+        z: dict[str, list[float]] = {"color": [], "truth": [], "maskrcnn": [], "color+maskrcnn": []}
         runs = [("color", config), ("truth", config), ("paper", paper)]
-        learned = None
+        learned = {}
         if args.maskrcnn:
-            from pomona.segment2d.maskrcnn import MaskRCNNSegmenter
+            from pomona.segment2d.maskrcnn import CombinedSegmenter, MaskRCNNSegmenter
 
-            learned = MaskRCNNSegmenter(args.maskrcnn, threads=1)
-            runs.insert(1, ("maskrcnn", config))
+            learned["maskrcnn"] = MaskRCNNSegmenter(args.maskrcnn, threads=1)
+            learned["color+maskrcnn"] = CombinedSegmenter(args.maskrcnn, threads=1)
+            runs[1:1] = [("maskrcnn", config), ("color+maskrcnn", config)]
         for seg, cfg in runs:
             allp, allt = [], []
             for name, folder in sets:
@@ -340,29 +342,29 @@ def main() -> None:
                     "truth" if seg == "paper" else seg,
                     cfg,
                     z.get(seg),
-                    learned=learned,
+                    learned=learned.get(seg),
                 )
                 allp += p
                 allt += t
                 if seg != "paper":
                     set_times[(name, seg)] = times
                     frustums += cl
-                print(f"{name:<19} {seg:<9} {fmt(evaluate_fruits(p, t))}")
+                print(f"{name:<19} {seg:<14} {fmt(evaluate_fruits(p, t))}")
             m = evaluate_fruits(allp, allt)
             results[seg] = m
-            print(f"{'ALL':<19} {seg:<9} {fmt(m)}")
+            print(f"{'ALL':<19} {seg:<14} {fmt(m)}")
         if args.repeats > 1:
             print()
             print(rng_spread(sets, config, args.repeats, results["color"]))
         print()
         print("By occlusion class (all sets):")
         print(
-            f"{'class':<8} {'segmenter':<9} {'truths':>6} {'F1':>6} {'rRMSE mm':>8} {'cMAE mm':>8}"
+            f"{'class':<8} {'segmenter':<14} {'truths':>6} {'F1':>6} {'rRMSE mm':>8} {'cMAE mm':>8}"
         )
         for seg, m in results.items():
             for cls, g in m.by_class.items():
                 print(
-                    f"{cls:<8} {seg:<9} {g.n_true:6d} {g.f1:6.3f} {g.radius_rmse_mm:8.2f} "
+                    f"{cls:<8} {seg:<14} {g.n_true:6d} {g.f1:6.3f} {g.radius_rmse_mm:8.2f} "
                     f"{g.center_mae_mm:8.2f}"
                 )
 
@@ -425,17 +427,18 @@ def main() -> None:
             f"  centre MAE <= 3 mm: {verdict(c.center_mae_mm <= 3.0)} "
             f"({c.center_mae_mm:.2f} mm; truth masks {t.center_mae_mm:.2f} mm)"
         )
-        if "maskrcnn" in results:
-            k = results["maskrcnn"]
+        for seg in learned:
+            k = results[seg]
             g = k.overall
             print(
-                f"  the road with the Mask R-CNN: F1 {g.f1:.3f}, radius RMSE {g.radius_rmse_mm:.2f}"
+                f"  the road with {seg}: F1 {g.f1:.3f}, radius RMSE {g.radius_rmse_mm:.2f}"
                 f" mm, centre MAE {g.center_mae_mm:.2f} mm, split {k.split_rate:.3f}"
             )
         for seg, label in (
             ("truth", "true masks"),
             ("color", "the colour road"),
             ("maskrcnn", "the Mask R-CNN road"),
+            ("color+maskrcnn", "the colour + Mask R-CNN road"),
         ):
             zs = np.asarray(z[seg])
             if not len(zs):

@@ -146,6 +146,18 @@ def test_trained_model_finds_every_disc(trained):
         assert min(on_disc) > 0.5
 
 
+def test_combined_segmenter_keeps_one_instance_per_disc(trained):
+    _root, path, frames = trained
+    seg = make_segmenter("color+maskrcnn", weights=str(path), seed=0)
+    for img, depth, discs in frames:
+        found = seg.segment(img, depth)
+        for disc in discs:
+            same = [f for f in found if (f.mask & disc).sum() >= 0.5 * (f.mask | disc).sum()]
+            assert len(same) == 1  # found once, by colour or by the network, not twice
+    with pytest.raises(InputError, match="iou"):
+        make_segmenter("color+maskrcnn", weights=str(path), iou=0.0)
+
+
 def test_resumed_training_ends_where_an_uninterrupted_one_does(trained, tmp_path):
     root, _path, _frames = trained
     samples = load_samples([root / "seq"])

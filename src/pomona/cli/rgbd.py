@@ -36,7 +36,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--segmenter",
         default="color",
-        help="2D segmenter: color (default) or maskrcnn (a model from 'pomona train', --weights)",
+        help="2D segmenter: color (default), maskrcnn (a model from 'pomona train', --weights) "
+        "or color+maskrcnn (the colour instances and the network's that overlap none of them)",
     )
     p.add_argument("--weights", default=None, help="the maskrcnn segmenter's model.pt")
     p.add_argument(
@@ -85,14 +86,17 @@ def build_config(args: argparse.Namespace):
     if not 0 < lo < hi:
         raise InputError(f"--diameter-range-mm needs 0 < MIN < MAX, got {lo} {hi}")
     seg_opts = {}
-    if args.segmenter == "maskrcnn":
+    learned = args.segmenter in ("maskrcnn", "color+maskrcnn")
+    if learned:
         if not args.weights:
-            raise InputError("--segmenter maskrcnn needs --weights MODEL.pt (from 'pomona train')")
+            raise InputError(
+                f"--segmenter {args.segmenter} needs --weights MODEL.pt (from 'pomona train')"
+            )
         seg_opts["weights"] = str(args.weights)
     elif args.weights:
-        raise InputError("--weights is for --segmenter maskrcnn")
+        raise InputError("--weights is for --segmenter maskrcnn or color+maskrcnn")
     if args.fruit_color:
-        if args.segmenter != "color":
+        if args.segmenter == "maskrcnn":
             raise InputError("--fruit-color is an option of the color segmenter")
         seg_opts["fruit_color"] = args.fruit_color
     return RGBDConfig(

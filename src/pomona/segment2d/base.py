@@ -186,7 +186,8 @@ def _ensure_builtin() -> None:
     if "color" not in _REGISTRY:
         from pomona.segment2d import color  # noqa: F401 - registers "color"
     if "maskrcnn" not in _REGISTRY:
-        from pomona.segment2d import maskrcnn  # noqa: F401 - registers "maskrcnn" (torch lazily)
+        # registers "maskrcnn" and "color+maskrcnn" (torch is imported when one is made)
+        from pomona.segment2d import maskrcnn  # noqa: F401
 
 
 def make_segmenter(name: str, *, seed: int | None = None, **options) -> Segmenter:

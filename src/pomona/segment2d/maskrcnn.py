@@ -34,6 +34,7 @@ from pomona.errors import InputError
 from pomona.segment2d.base import Instance, check_inputs, register_segmenter
 
 __all__ = [
+    "CombinedSegmenter",
     "MaskRCNNConfig",
     "MaskRCNNSegmenter",
     "build_model",
@@ -351,3 +352,56 @@ class MaskRCNNSegmenter:
 
 
 register_segmenter("maskrcnn", MaskRCNNSegmenter)
+
+
+class CombinedSegmenter:
+    """The colour segmenter's instances and the Mask R-CNN's that overlap none of them
+    (:class:`Segmenter`): the colour masks follow the fruit's colour edges to the pixel, the
+    network finds the fruits colour misses (in shade, in pieces between leaves, merged with a
+    neighbour).
+
+    Args:
+        weights: the Mask R-CNN checkpoint.
+        iou: a network instance whose mask IoU with a colour instance reaches this is the same
+            fruit and is left out.
+        rng: seeds the colour segmenter's K-means.
+        score_threshold, threads: of the Mask R-CNN (:class:`MaskRCNNSegmenter`).
+        **color_options: options of the colour segmenter.
+    """
+
+    complete_masks = False
+
+    def __init__(
+        self,
+        weights: str | Path,
+        *,
+        iou: float = 0.5,
+        rng=0,
+        score_threshold: float = 0.5,
+        threads: int | None = None,
+        **color_options,
+    ) -> None:
+        from pomona.segment2d.color import ColorSegmenter
+
+        if not 0 < iou <= 1:
+            raise InputError(f"iou must lie in (0, 1], got {iou}")
+        self.iou = float(iou)
+        self.color = ColorSegmenter(rng=rng, **color_options)
+        self.learned = MaskRCNNSegmenter(weights, score_threshold=score_threshold, threads=threads)
+
+    def segment(self, color: np.ndarray, depth_m: np.ndarray | None = None) -> list[Instance]:
+        """Instances by descending score."""
+        found = self.color.segment(color, depth_m)
+        kept = list(found)
+        for inst in self.learned.segment(color, depth_m):
+            if all(
+                np.count_nonzero(inst.mask & c.mask)
+                < self.iou * np.count_nonzero(inst.mask | c.mask)
+                for c in found
+            ):
+                kept.append(inst)
+        kept.sort(key=lambda inst: -inst.score)
+        return kept
+
+
+register_segmenter("color+maskrcnn", CombinedSegmenter)
