@@ -282,10 +282,8 @@ def _cached_model(path: Path):
     sequence makes one segmenter per frame)."""
     try:
         st = path.stat()
-    except OSError as exc:
-        raise InputError(
-            f"Mask R-CNN weights {path} not found (train one with `pomona train`)"
-        ) from exc
+    except OSError:
+        return load_checkpoint(path)[:2]  # raises its error for a missing file
     key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
     if key not in _LOADED:
         model, cfg, _ = load_checkpoint(path)

@@ -33,6 +33,8 @@ import numpy as np
 
 from pomona.errors import InputError
 from pomona.io.atomic import atomic_path
+from pomona.io.rgbd import DEPTH_EXTS
+from pomona.segment2d.base import Instance
 from pomona.segment2d.maskrcnn import (
     CHECKPOINT_FORMAT,
     MaskRCNNConfig,
@@ -45,9 +47,6 @@ from pomona.segment2d.maskrcnn import (
 log = logging.getLogger(__name__)
 
 __all__ = ["TrainConfig", "TrainingSample", "load_samples", "train_maskrcnn"]
-
-_IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
-_DEPTH_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
 
 
 @dataclass(frozen=True)
@@ -166,7 +165,7 @@ def _coco_samples(path: Path, depth_scale: float | None, category: str | None):
         )
         if color is None:
             raise InputError(f"{path}: image {im.file_name} not found beside it or in images/")
-        depth = _find(path.parent / "depth", name.stem, _DEPTH_SUFFIXES)
+        depth = _find(path.parent / "depth", name.stem, DEPTH_EXTS)
         out.append(
             TrainingSample(
                 name.stem,
@@ -230,10 +229,7 @@ def _target(masks: list[np.ndarray], min_pixels: int, shape):
     import torch
 
     masks = [m for m in masks if int(m.sum()) >= min_pixels]
-    boxes = []
-    for m in masks:
-        rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
-        boxes.append([cols[0], rows[0], cols[-1] + 1, rows[-1] + 1])
+    boxes = [Instance.from_mask(m, 1.0).box_xyxy for m in masks]
     stack = np.array(masks, dtype=np.uint8).reshape(-1, *shape)
     return {
         "boxes": torch.tensor(np.array(boxes, np.float32).reshape(-1, 4)),
