@@ -87,6 +87,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], help="config override FIELD=VALUE")
     ap.add_argument("--overlays", type=Path, default=None, help="write overlay JPEGs here")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--maskrcnn",
+        metavar="MODEL_PT",
+        default=None,
+        help="measure this trained Mask R-CNN (`pomona train`) instead of the colour segmenter "
+        "(the photographs have no depth: its depth colormap is black)",
+    )
     args = ap.parse_args(argv)
 
     if not (args.data / "instances_val.json").is_file():
@@ -95,7 +102,14 @@ def main(argv: list[str] | None = None) -> int:
     paths, truths = load_coco(args.data)
     if args.limit > 0:
         paths, truths = paths[: args.limit], truths[: args.limit]
-    seg = ColorSegmenter(rng=args.seed, **parse_overrides(args.set))
+    if args.maskrcnn:
+        from pomona.segment2d.maskrcnn import MaskRCNNSegmenter
+
+        seg = MaskRCNNSegmenter(args.maskrcnn)
+        thr = seg.score_threshold
+    else:
+        seg = ColorSegmenter(rng=args.seed, **parse_overrides(args.set))
+        thr = seg.config.min_score
     if args.overlays is not None:
         args.overlays.mkdir(parents=True, exist_ok=True)
 
@@ -111,7 +125,6 @@ def main(argv: list[str] | None = None) -> int:
         if args.overlays is not None:
             cv2.imwrite(str(args.overlays / (path.stem + ".jpg")), draw_overlay(rgb, inst, truth))
 
-    thr = seg.config.min_score
     print(f"AppleBBCH81 val: {len(paths)} images, {sum(len(t) for t in truths)} apple boxes")
     print(f"config: {dataclasses.asdict(seg.config)}")
     print()
