@@ -223,6 +223,7 @@ def run_sequence(
     cfg = config or RGBDConfig()
     if int(jobs) != jobs or jobs < 1:
         raise InputError(f"jobs must be a positive whole number, got {jobs!r}")
+    jobs = int(jobs)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"output {out} exists and is not a folder")
@@ -243,8 +244,8 @@ def run_sequence(
         finished += 1
         if progress:
             progress(finished, total, item.name)
-    if int(jobs) > 1 and len(todo) > 1:
-        results = _run_parallel(todo, min(int(jobs), len(todo)), rng_seed, out, cfg, options)
+    if jobs > 1 and len(todo) > 1:
+        results = _run_parallel(todo, min(jobs, len(todo)), rng_seed, out, cfg, options)
     else:
         results = ((i, _run_frame(item, rng_seed + i, out, cfg, options)) for i, item in todo)
     for i, outcome in results:

@@ -57,6 +57,7 @@ class TrainConfig:
         iterations: SGD steps.
         batch: images per step.
         lr: peak learning rate (after ``warmup`` steps).
+        warmup: steps over which the rate rises linearly to ``lr``.
         crop: images are cropped (or padded) to this many pixels square; they are seen at their
             own scale, as at inference.
         min_pixels: instances with fewer visible pixels (after cropping) are not targets.
@@ -338,6 +339,4 @@ def train_maskrcnn(
             _save(path, model, optimizer, done, rng, model_cfg, cfg, losses)
         if progress:
             progress(done, cfg.iterations, losses)
-    if start >= cfg.iterations and not path.exists():
-        _save(path, model, optimizer, start, rng, model_cfg, cfg, losses)
     return path
