@@ -251,7 +251,12 @@ def timing_row(times: list[dict]) -> dict:
 
 def fmt(m) -> str:
     g = m.overall
-    split = f"{m.split_correct}/{m.split_pairs} ({m.split_rate:.1%})" if m.split_pairs else "-"
+    split = (
+        f"{m.split_correct}/{m.split_pairs} ({m.split_rate:.1%}) {m.split_merged:3d} "
+        f"{m.separation_rate:6.1%}"
+        if m.split_pairs
+        else "-"
+    )
     return (
         f"{g.n_true:5d} {g.precision:6.3f} {g.recall:6.3f} {g.f1:6.3f} {g.ap:6.3f} "
         f"{g.radius_rmse_mm:8.2f} {g.radius_bias_mm:+7.2f} {g.diameter_r2:6.3f} "
@@ -309,7 +314,7 @@ def main() -> None:
 
         head = (
             f"{'set':<19} {'segmenter':<14} {'truths':>5} {'P':>6} {'R':>6} {'F1':>6} {'AP':>6} "
-            f"{'rRMSE mm':>8} {'r bias':>7} {'R2':>6} {'cMAE mm':>8}  split"
+            f"{'rRMSE mm':>8} {'r bias':>7} {'R2':>6} {'cMAE mm':>8}  split (merged, separation)"
         )
         results = {}
         set_times: dict[tuple[str, str], list[dict]] = {}
@@ -433,6 +438,7 @@ def main() -> None:
             print(
                 f"  the road with {seg}: F1 {g.f1:.3f}, radius RMSE {g.radius_rmse_mm:.2f}"
                 f" mm, centre MAE {g.center_mae_mm:.2f} mm, split {k.split_rate:.3f}"
+                f" (separation {k.separation_rate:.3f})"
             )
         for seg, label in (
             ("truth", "true masks"),
@@ -451,7 +457,8 @@ def main() -> None:
         sc, st = results["color"], results["truth"]
         print(
             f"  split >= 0.95: {verdict(sc.split_rate >= 0.95)} ({sc.split_rate:.3f}; "
-            f"truth masks {st.split_rate:.3f})"
+            f"truth masks {st.split_rate:.3f}); separation of the pairs found (split / split +"
+            f" merged, the clustering's share): {sc.separation_rate:.3f}"
         )
         print(
             f"  3D stages <= 50 ms per Kinect v2 frame: "

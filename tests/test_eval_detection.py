@@ -11,10 +11,12 @@ from pomona.eval.detection import (
     box_iou,
     boxes_from_masks,
     detection_metrics,
+    mask_coverage,
     mask_iou,
     match_detections,
     plot_pr_curve,
 )
+from pomona.eval.fruits import FramePredictions, FrameTruth, evaluate_fruits
 
 
 def test_box_iou_hand_computed():
@@ -136,3 +138,45 @@ def test_plot_pr_curve(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(InputError, match="does not exist"):
         plot_pr_curve(m, tmp_path / "missing" / "pr.png")
+
+
+def test_mask_coverage_hand_computed():
+    a = np.zeros((2, 4, 4), bool)
+    a[0, :2] = True  # top half
+    a[1] = True
+    b = np.zeros((2, 4, 4), bool)
+    b[0, :, :2] = True  # left half: a[0] covers 4 of its 8 pixels
+    np.testing.assert_allclose(mask_coverage(a, b), [[0.5, 0.0], [1.0, 0.0]])
+    assert mask_coverage(a[:0], b).shape == (0, 2)
+
+
+def _discs(centres, r=10, size=64):
+    yy, xx = np.mgrid[:size, :size]
+    return np.stack([(xx - cx) ** 2 + (yy - cy) ** 2 <= r * r for cx, cy in centres])
+
+
+@pytest.mark.parametrize(
+    "case, expect",
+    [("split", (1, 0, 1.0)), ("merged", (0, 1, 0.0)), ("missed", (0, 0, float("nan")))],
+)
+def test_touching_pairs_split_merged_or_missed(case, expect):
+    """Two touching discs: found as two, merged into one mask, or one of them not found."""
+    masks = _discs([(20, 32), (40, 32)])
+    truth = FrameTruth(
+        ids=np.array([1, 2]),
+        centers=np.zeros((2, 3)),
+        diameters=np.full(2, 0.08),
+        occlusion=np.array(["easy", "easy"]),
+        masks=masks,
+        pairs=((1, 2),),
+    )
+    pred_masks = {"split": masks, "merged": masks.any(0)[None], "missed": masks[:1]}[case]
+    n = len(pred_masks)
+    pred = FramePredictions(np.ones(n), np.zeros((n, 3)), np.full(n, 0.08), pred_masks)
+    m = evaluate_fruits([pred], [truth])
+    correct, merged, separation = expect
+    assert (m.split_pairs, m.split_correct, m.split_merged) == (1, correct, merged)
+    np.testing.assert_equal(m.separation_rate, separation)
+    d = m.as_dict()["split"]
+    assert d["missed"] == 1 - correct - merged
+    assert ("1 merged into one" in m.split_summary()) == (case == "merged")

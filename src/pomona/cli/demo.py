@@ -123,9 +123,7 @@ def run_rgbd(args: argparse.Namespace) -> int:
     )
     print()
     print_table(metrics.table())
-    print(
-        f"touching/overlapping pairs split correctly: {metrics.split_correct}/{metrics.split_pairs}"
-    )
+    print(metrics.split_summary())
     print()
     print(
         f"done in {time.perf_counter() - t0:.0f} s: {out / 'report.html'} (report), "

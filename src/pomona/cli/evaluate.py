@@ -136,8 +136,5 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(to_jsonable(m.as_dict()), indent=2))
         return 0
     print_table(m.table())
-    print(
-        f"touching/overlapping pairs split correctly: {m.split_correct}/{m.split_pairs}"
-        + (f" ({m.split_rate:.1%})" if m.split_pairs else "")
-    )
+    print(m.split_summary())
     return 0

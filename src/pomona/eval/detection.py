@@ -142,6 +142,24 @@ def boxes_from_masks(masks) -> np.ndarray:
     return out
 
 
+def _overlap_counts(a, b, what: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, M) intersection pixel counts and the (N,) and (M,) areas of two mask stacks."""
+    from scipy import sparse
+
+    ma = _as_masks(a, f"{what} (first argument)")
+    mb = _as_masks(b, f"{what} (second argument)")
+    if len(ma) == 0 or len(mb) == 0:
+        return np.zeros((len(ma), len(mb))), np.zeros(len(ma)), np.zeros(len(mb))
+    if ma.shape[1:] != mb.shape[1:]:
+        raise InputError(
+            f"{what}: masks must share one image size, got {ma.shape[1:]} and {mb.shape[1:]}"
+        )
+    fa = sparse.csr_matrix(ma.reshape(len(ma), -1), dtype=np.float64)
+    fb = sparse.csr_matrix(mb.reshape(len(mb), -1), dtype=np.float64)
+    inter = np.asarray((fa @ fb.T).todense())
+    return inter, np.asarray(fa.sum(axis=1)).ravel(), np.asarray(fb.sum(axis=1)).ravel()
+
+
 def mask_iou(a, b) -> np.ndarray:
     """Intersection over union of every pair of masks.
 
@@ -155,24 +173,18 @@ def mask_iou(a, b) -> np.ndarray:
     Returns:
         (N, M) float64 IoU in [0, 1]; 0 where both masks are empty.
     """
-    from scipy import sparse
-
-    ma = _as_masks(a, "mask_iou (first argument)")
-    mb = _as_masks(b, "mask_iou (second argument)")
-    if len(ma) == 0 or len(mb) == 0:
-        return np.zeros((len(ma), len(mb)))
-    if ma.shape[1:] != mb.shape[1:]:
-        raise InputError(
-            f"mask_iou: masks must share one image size, got {ma.shape[1:]} and {mb.shape[1:]}"
-        )
-    fa = sparse.csr_matrix(ma.reshape(len(ma), -1), dtype=np.float64)
-    fb = sparse.csr_matrix(mb.reshape(len(mb), -1), dtype=np.float64)
-    inter = np.asarray((fa @ fb.T).todense())
-    area_a = np.asarray(fa.sum(axis=1)).ravel()
-    area_b = np.asarray(fb.sum(axis=1)).ravel()
+    inter, area_a, area_b = _overlap_counts(a, b, "mask_iou")
     union = area_a[:, None] + area_b[None, :] - inter
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(union > 0, inter / union, 0.0)
+
+
+def mask_coverage(a, b) -> np.ndarray:
+    """Share of each mask of ``b`` that each mask of ``a`` covers: (N, M) float64 in [0, 1],
+    ``|a_i & b_j| / |b_j|`` (0 where ``b_j`` is empty). Same arguments as :func:`mask_iou`."""
+    inter, _, area_b = _overlap_counts(a, b, "mask_coverage")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(area_b[None, :] > 0, inter / area_b[None, :], 0.0)
 
 
 @dataclass(frozen=True)

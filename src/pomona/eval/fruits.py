@@ -12,7 +12,11 @@ within a fraction of the true radius. Then:
 * everything again by occlusion class (easy / common / hard): truths of the other classes are
   ignored there, COCO-style (an estimate matched to one counts neither way);
 * splitting: of the truth pairs that touch or overlap in the image, the share whose two fruits are
-  both found as two different estimates.
+  both found as two different estimates. A pair that is not split is *merged* when one estimate
+  covers at least half of each fruit's visible pixels (the two were taken for one fruit), else
+  *missed* (a fruit of it was not found, or found with too poor a mask). The *separation* rate,
+  split / (split + merged), asks the clustering's question alone: of the pairs found, how many
+  came out as two fruits. Merges are only told apart with mask matching.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pomona.errors import InputError
-from pomona.eval.detection import average_precision, mask_iou, match_detections
+from pomona.eval.detection import average_precision, mask_coverage, mask_iou, match_detections
 
 OCCLUSION_CLASSES = ("easy", "common", "hard")
 
@@ -84,10 +88,33 @@ class FruitMetrics:
     pr_recall: np.ndarray
     pr_precision: np.ndarray
     match: str
+    split_merged: int = 0
 
     @property
     def split_rate(self) -> float:
         return self.split_correct / self.split_pairs if self.split_pairs else float("nan")
+
+    @property
+    def separation_rate(self) -> float:
+        """split / (split + merged): of the pairs found, the share split in two."""
+        found = self.split_correct + self.split_merged
+        return self.split_correct / found if found else float("nan")
+
+    def split_summary(self) -> str:
+        """One sentence on the touching pairs: split, merged, missed."""
+        if not self.split_pairs:
+            return "no touching or overlapping fruit pairs in the truth"
+        text = (
+            f"touching/overlapping pairs split correctly: {self.split_correct}/"
+            f"{self.split_pairs} ({self.split_rate:.1%})"
+        )
+        if self.match == "mask":
+            missed = self.split_pairs - self.split_correct - self.split_merged
+            text += (
+                f"; {self.split_merged} merged into one, {missed} with a fruit missed"
+                f" (separation {self.separation_rate:.1%} of the pairs found)"
+            )
+        return text
 
     def as_dict(self) -> dict:
         return {
@@ -98,6 +125,9 @@ class FruitMetrics:
                 "pairs": self.split_pairs,
                 "correct": self.split_correct,
                 "rate": self.split_rate,
+                "merged": self.split_merged,
+                "missed": self.split_pairs - self.split_correct - self.split_merged,
+                "separation_rate": self.separation_rate,
             },
         }
 
@@ -202,7 +232,7 @@ def evaluate_fruits(
     recs = {g: [] for g in groups}
     sizes = {g: [] for g in groups}
     cerr = {g: [] for g in groups}
-    split_pairs = split_ok = 0
+    split_pairs = split_ok = split_merged = 0
     for pred, truth in zip(predictions, truths, strict=True):
         sim = _similarity(pred, truth, match)
         occ = np.asarray(truth.occlusion)
@@ -217,12 +247,19 @@ def evaluate_fruits(
                 cerr[g].append(float(np.linalg.norm(pred.centers[p_i] - truth.centers[t_i])))
             if g == "all":
                 index = {int(i): k for k, i in enumerate(truth.ids)}
+                cover = None
                 for a, b in truth.pairs:
                     if a not in index or b not in index or base[index[a]] or base[index[b]]:
                         continue
                     split_pairs += 1
-                    pa, pb = m.true_to_pred[index[a]], m.true_to_pred[index[b]]
-                    split_ok += int(pa >= 0 and pb >= 0 and pa != pb)
+                    ia, ib = index[a], index[b]
+                    pa, pb = m.true_to_pred[ia], m.true_to_pred[ib]
+                    if pa >= 0 and pb >= 0 and pa != pb:
+                        split_ok += 1
+                    elif match == "mask" and len(pred.scores):
+                        if cover is None:
+                            cover = mask_coverage(pred.masks, truth.masks)
+                        split_merged += int(np.any((cover[:, ia] >= 0.5) & (cover[:, ib] >= 0.5)))
     overall = _group(recs["all"], sizes["all"], cerr["all"], score_threshold)
     by_class = {g: _group(recs[g], sizes[g], cerr[g], score_threshold) for g in OCCLUSION_CLASSES}
     scores = np.concatenate([r[0] for r in recs["all"]]) if recs["all"] else np.zeros(0)
@@ -231,7 +268,9 @@ def evaluate_fruits(
     ctp = np.cumsum(tp[order])
     recall = ctp / max(overall.n_true, 1)
     precision = ctp / np.arange(1, len(order) + 1)
-    return FruitMetrics(overall, by_class, split_pairs, split_ok, recall, precision, match)
+    return FruitMetrics(
+        overall, by_class, split_pairs, split_ok, recall, precision, match, split_merged
+    )
 
 
 def plot_pr(metrics: FruitMetrics, path) -> None:

@@ -31,10 +31,8 @@ def write_run_report(
         n_frames = len({f["frame"] for f in fruits} | done)
     notes = []
     if metrics is not None and metrics.split_pairs:
-        notes.append(
-            f"Touching or overlapping fruit pairs split correctly: {metrics.split_correct} of "
-            f"{metrics.split_pairs} ({metrics.split_rate:.1%})."
-        )
+        summary = metrics.split_summary()
+        notes.append(summary[0].upper() + summary[1:] + ".")
     failed = doc.get("failed_frames") or []
     if failed:
         notes.append(
