@@ -164,3 +164,33 @@ def test_disagreeing_readings_state_a_wider_uncertainty():
     assert wide.diameter_std >= 0.005 and wide.confidence < off.confidence
     (bare,) = state_disagreement([replace(off, sphere=None)])
     assert bare.diameter_std == off.diameter_std
+
+
+def test_fruit_without_usable_depth_is_placed_by_its_outline():
+    """A dark fruit returns almost no depth; the few pixels its mask has are background and
+    flying pixels scattered over metres. Their median would put it a metre off; its outline and
+    the frame's fruit sizes place it within a centimetre."""
+    from pomona.sizing import shrink_to_population
+
+    rng = np.random.default_rng(3)
+    c, radius = np.array([0.1, -0.05, 0.6]), 0.045
+    ids, _depth = render_spheres([(c, radius)])
+    mask = ids == 1
+    junk = np.where(mask & (rng.random(mask.shape) < 0.03), rng.uniform(0.5, 3.3, mask.shape), 0.0)
+    est = measure_fruit_rgbd(mask, junk, CAM, rng=rng)
+    assert est is not None and est.method == "silhouette+size" and est.depth_free
+    assert est.visible_fraction > 0.9
+    # Alone, only the size prior's middle (42.5 mm) places it, with an uncertainty to match.
+    ratio = est.radius / radius
+    np.testing.assert_allclose(est.center, c * ratio, atol=0.002)
+    assert abs(est.diameter - 2 * radius) < 2 * est.diameter_std
+    # Five well measured fruits of 90 mm in the frame: it takes their size and moves out along
+    # its cone, keeping its outline.
+    good = [_estimate(d, 0.001) for d in (0.089, 0.090, 0.091, 0.090, 0.092)]
+    placed = shrink_to_population([*good, est])[-1]
+    assert placed.method == "silhouette+size+prior"
+    assert abs(placed.diameter - 0.090) < 0.003
+    assert np.linalg.norm(placed.center - c) < 0.01
+    np.testing.assert_allclose(
+        placed.center / np.linalg.norm(placed.center), est.center / np.linalg.norm(est.center)
+    )

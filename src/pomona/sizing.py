@@ -134,10 +134,15 @@ class FruitEstimate:
         center_std: (3,) standard uncertainty of the centre, metres.
         visible_fraction: share of the fruit's silhouette seen (not occluded), in [0, 1].
         confidence: how much the measurement is to be trusted, in (0, 1]: exp(-relative error/0.1).
-        method: "silhouette", "silhouette+sphere" or "sphere".
+        method: "silhouette", "silhouette+sphere", "sphere" (with "+depth" or "+ray" where the
+            sphere was moved onto the measured surface or a ray) or "silhouette+size" (no usable
+            depth: placed by the outline at the distance a fruit of the expected size subtends
+            it), each with "+prior" where the frame's fruit sizes moved it.
         n_points: 3D points of the fruit.
         silhouette: the cone fit, if one was possible.
-        sphere: the 3D sphere fit, if one was possible.
+        sphere: the 3D sphere fit, if one was possible (and used).
+        depth_free: located by the outline alone, so that its distance follows its size (a
+            larger fruit of the same outline is proportionally farther).
     """
 
     center: np.ndarray
@@ -150,6 +155,7 @@ class FruitEstimate:
     n_points: int
     silhouette: SilhouetteFit | None = None
     sphere: SphereFit | None = None
+    depth_free: bool = False
 
     @property
     def radius(self) -> float:
@@ -255,6 +261,36 @@ def _outline_reading(
     if not rmin <= r <= rmax:
         return None
     return _Outline(sil.axis * dist, r, r_se, 2.0 * dist * across)
+
+
+def _one_surface(points: np.ndarray, cfg: SizingConfig) -> bool:
+    """Whether (N, 3) points could be one fruit's seen surface: their distances from the camera
+    spread (1.4826 MAD) over less than the largest admissible radius."""
+    dist = np.sqrt(np.einsum("ij,ij->i", points, points))
+    spread = 1.4826 * float(median(np.abs(dist - median(dist)))) if len(dist) else np.inf
+    return spread < cfg.prior.radius_bounds[1]
+
+
+def _outline_only(sil: SilhouetteFit, n_points: int, cfg: SizingConfig) -> FruitEstimate:
+    """A sphere of the prior's middle size (uncertain by a quarter of its range) whose outline
+    is ``sil``: on the cone's axis at the distance where it subtends the cone (the circle fit's,
+    which needs no prior on the outline's shape)."""
+    rmin, rmax = cfg.prior.radius_bounds
+    r, r_std = 0.5 * (rmin + rmax), 0.25 * (rmax - rmin)
+    dist = r * math.sqrt(1.0 + sil.tan_radius**2) / sil.tan_radius
+    diam, d_std = 2.0 * r, 2.0 * r_std
+    return FruitEstimate(
+        center=sil.axis * dist,
+        diameter=float(diam),
+        diameter_std=float(d_std),
+        center_std=np.full(3, dist * r_std / r),
+        visible_fraction=float(sil.visible_fraction),
+        confidence=float(_confidence(d_std, diam)),
+        method="silhouette+size",
+        n_points=n_points,
+        silhouette=sil,
+        depth_free=True,
+    )
 
 
 def _sphere_reading(points: np.ndarray, cfg: SizingConfig, rng) -> SphereFit | None:
@@ -368,6 +404,11 @@ def measure_fruit_rgbd(
         )
         sil = None
     outline = _outline_reading(sil, mask, depth_m, intrinsics, cfg) if sil is not None else None
+    if outline is None and sil is not None and not _one_surface(points, cfg):
+        # No interior depth, and the mask's points scatter over more than a fruit's depth (a dark
+        # fruit's missing returns, with background and flying pixels in them): placed by the
+        # median of those points it would be metres off. The outline alone locates it.
+        return _outline_only(sil, len(points), cfg)
     if outline is None and sph is None:
         return None
 
@@ -455,7 +496,8 @@ def shrink_to_population(
     better than the spread that would move by under a quarter of its own standard error is kept as
     it is). The sphere is scaled about the middle of the fruit's seen surface (the median of
     its ``points``, (N, 3) each), which so stays on it; without points the centre moves along
-    its viewing ray, keeping the front surface. Estimates that moved get ``+prior`` in their ``method``.
+    its viewing ray, keeping the front surface; a ``depth_free`` estimate scales about the camera
+    (its outline stays put). Estimates that moved get ``+prior`` in their ``method``.
 
     Returns the estimates in the same order.
     """
@@ -474,7 +516,10 @@ def shrink_to_population(
             # A good measurement that would move well within its own error: keep it.
             out.append(e)
             continue
-        if points is not None and len(points[k]):
+        if e.depth_free:
+            # Placed by its outline: the same outline on a larger fruit is farther.
+            center = e.center * (d / e.diameter)
+        elif points is not None and len(points[k]):
             # Scale the sphere about the middle of the seen surface, which stays on it.
             anchor = np.median(np.asarray(points[k], float), axis=0)
             center = anchor + (e.center - anchor) * (d / e.diameter)
