@@ -226,3 +226,67 @@ def test_cli_train_then_rgbd_with_the_model(trained, tmp_path, capsys):
     assert doc["options"]["segmenter"] == "maskrcnn" and doc["failed_frames"] == []
     rc = main(["rgbd", str(root / "seq"), "--out", str(run), "--segmenter", "maskrcnn"])
     assert rc == 2 and "--weights" in capsys.readouterr().err
+
+
+def test_onnx_export_runs_without_torch_and_finds_the_same(trained, tmp_path, capsys):
+    """`pomona export` then the .onnx on onnxruntime: the torch segmenter's instances, to the
+    pixel; then the road with it."""
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from pomona.segment2d.maskrcnn_onnx import OnnxMaskRCNNSegmenter
+
+    root, path, frames = trained
+    onnx_path = tmp_path / "model.onnx"
+    argv = ["export", str(path), "--out", str(onnx_path), "--size", f"{SIDE}x{SIDE}"]
+    assert main(argv) == 0 and "exported" in capsys.readouterr().out
+    by_torch = make_segmenter("maskrcnn", weights=str(path), threads=1)
+    by_onnx = make_segmenter("maskrcnn", weights=str(onnx_path), threads=1)
+    assert isinstance(by_onnx, OnnxMaskRCNNSegmenter)
+    for img, depth, _discs in frames:
+        a, b = by_torch.segment(img, depth), by_onnx.segment(img, depth)
+        assert len(a) == len(b) >= 2
+        for x, y in zip(a, b, strict=True):
+            assert abs(x.score - y.score) < 1e-4
+            assert (x.mask != y.mask).sum() <= 2  # float rounding at the 0.5 cut, if anything
+    combined = make_segmenter("color+maskrcnn", weights=str(onnx_path), seed=0)
+    assert len(combined.segment(*frames[0][:2])) >= 2
+    run = tmp_path / "run"
+    argv = ["rgbd", str(root / "seq"), "--out", str(run), "--quiet", "--segmenter", "maskrcnn",
+            "--weights", str(onnx_path)]  # fmt: skip
+    assert main(argv) == 0
+    assert json.loads((run / "fruits.json").read_text())["failed_frames"] == []
+    # An export is for one image size.
+    with pytest.raises(InputError, match=f"exported for {SIDE}x{SIDE}.*--size 64x48"):
+        by_onnx.segment(np.zeros((48, 64, 3), np.uint8))
+
+
+def test_bad_onnx_exports_are_clear_errors(trained, tmp_path, capsys):
+    onnx = pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from onnx import TensorProto, helper
+
+    from pomona.segment2d.maskrcnn_onnx import OnnxMaskRCNNSegmenter, export_onnx
+
+    _root, path, _frames = trained
+    with pytest.raises(InputError, match="not found"):
+        OnnxMaskRCNNSegmenter(tmp_path / "none.onnx")
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not a model")
+    with pytest.raises(InputError, match="not a readable ONNX"):
+        make_segmenter("maskrcnn", weights=str(junk))
+    # A valid ONNX graph that pomona did not export.
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])
+    graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g", [x], [y])
+    foreign = tmp_path / "foreign.onnx"
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], ir_version=8)
+    onnx.save(model, str(foreign))
+    with pytest.raises(InputError, match="not a pomona"):
+        OnnxMaskRCNNSegmenter(foreign)
+    with pytest.raises(InputError, match="outside"):
+        export_onnx(path, tmp_path / "m.onnx", height=8, width=8)
+    assert main(["export", str(path), "--out", str(tmp_path / "m.onnx"), "--size", "96"]) == 2
+    assert "WIDTHxHEIGHT" in capsys.readouterr().err
+    assert main(["export", str(path), "--out", str(tmp_path / "m.pt"), "--size", "96x96"]) == 2
+    assert ".onnx" in capsys.readouterr().err
+    assert not (tmp_path / "m.onnx").exists()

@@ -19,7 +19,7 @@ from pomona import __version__
 from pomona.errors import PomonaError
 
 # Subcommands in the order --help lists them.
-SUBCOMMANDS = ("demo", "fit", "synth", "rgbd", "evaluate", "train")
+SUBCOMMANDS = ("demo", "fit", "synth", "rgbd", "evaluate", "train", "export")
 
 
 def build_parser() -> argparse.ArgumentParser:

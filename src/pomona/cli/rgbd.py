@@ -39,7 +39,12 @@ def register(subparsers) -> None:
         help="2D segmenter: color (default), maskrcnn (a model from 'pomona train', --weights) "
         "or color+maskrcnn (the colour instances and the network's that overlap none of them)",
     )
-    p.add_argument("--weights", default=None, help="the maskrcnn segmenter's model.pt")
+    p.add_argument(
+        "--weights",
+        default=None,
+        help="the maskrcnn segmenter's model: model.pt (torch) or an export from 'pomona "
+        "export' (.onnx, runs on onnxruntime)",
+    )
     p.add_argument(
         "--fruit-color",
         choices=["auto", "red", "yellow"],
@@ -90,7 +95,8 @@ def build_config(args: argparse.Namespace):
     if learned:
         if not args.weights:
             raise InputError(
-                f"--segmenter {args.segmenter} needs --weights MODEL.pt (from 'pomona train')"
+                f"--segmenter {args.segmenter} needs --weights MODEL.pt (from 'pomona train') "
+                "or MODEL.onnx (from 'pomona export')"
             )
         seg_opts["weights"] = str(args.weights)
     elif args.weights:

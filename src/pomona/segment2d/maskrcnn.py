@@ -8,6 +8,10 @@ by a 1x1 convolution, and the fused maps feed a feature pyramid (FPN) and torchv
 R-CNN heads (region proposals, boxes, masks). With ``use_depth=False`` only the colour trunk
 exists (a plain Mask R-CNN).
 
+Inference runs on torch (:class:`MaskRCNNSegmenter`, a ``.pt`` checkpoint) or, without torch,
+on onnxruntime (a model exported by :func:`pomona.segment2d.maskrcnn_onnx.export_onnx`,
+``pomona export``; the ``infer`` extra): :func:`learned_segmenter` picks by the file's suffix.
+
 Weights: ``weights_backbone="DEFAULT"`` starts both trunks from torchvision's ImageNet weights
 (downloaded once by torchvision's weights API; trunks then use frozen batch norm, torchvision's
 convention); ``None`` starts from scratch with group norm (no download: what the tests and this
@@ -39,6 +43,8 @@ __all__ = [
     "MaskRCNNSegmenter",
     "build_model",
     "depth_jet",
+    "input_array",
+    "learned_segmenter",
     "load_checkpoint",
     "model_input",
     "native_scale",
@@ -129,16 +135,45 @@ def depth_jet(depth_m: np.ndarray | None, shape: tuple[int, int], depth_range_m)
     return jet
 
 
-def model_input(color: np.ndarray, depth_m: np.ndarray | None, config: MaskRCNNConfig):
-    """The (C, H, W) float32 tensor the model takes: RGB in [0, 1], then (with ``use_depth``)
+def input_array(
+    color: np.ndarray, depth_m: np.ndarray | None, config: MaskRCNNConfig
+) -> np.ndarray:
+    """The (C, H, W) float32 array the model takes: RGB in [0, 1], then (with ``use_depth``)
     the depth colormap in [0, 1]."""
-    import torch
-
     planes = [np.asarray(color, np.uint8)]
     if config.use_depth:
         planes.append(depth_jet(depth_m, color.shape[:2], config.depth_range_m))
-    x = np.concatenate(planes, axis=2).transpose(2, 0, 1)
-    return torch.from_numpy(np.ascontiguousarray(x)).float().div_(255.0)
+    x = np.concatenate(planes, axis=2).transpose(2, 0, 1).astype(np.float32)
+    return np.ascontiguousarray(x / np.float32(255.0))
+
+
+def model_input(color: np.ndarray, depth_m: np.ndarray | None, config: MaskRCNNConfig):
+    """:func:`input_array` as a torch tensor."""
+    import torch
+
+    return torch.from_numpy(input_array(color, depth_m, config))
+
+
+def detections_to_instances(
+    scores: np.ndarray,
+    masks: np.ndarray,
+    score_threshold: float,
+    mask_threshold: float,
+    label: str,
+) -> list[Instance]:
+    """Instances, by descending score, of the network's (N,) scores and (N, 1, H, W) mask
+    probabilities: those scoring at least ``score_threshold``, masks cut at ``mask_threshold``
+    (empty ones dropped)."""
+    keep = np.asarray(scores) >= score_threshold
+    found = [
+        Instance.from_mask(m, float(s), label=label)
+        for m, s in zip(
+            np.asarray(masks)[keep, 0] > mask_threshold, np.asarray(scores)[keep], strict=True
+        )
+        if m.any()
+    ]
+    found.sort(key=lambda inst: -inst.score)
+    return found
 
 
 def _trunk(name: str, weights: str | None):
@@ -337,19 +372,27 @@ class MaskRCNNSegmenter:
         native_scale(self.model, *color.shape[:2])
         with torch.inference_mode():
             out = self.model([x])[0]
-        keep = out["scores"] >= self.score_threshold
-        masks = (out["masks"][keep, 0] > self.mask_threshold).numpy()
-        scores = out["scores"][keep].numpy()
-        found = [
-            Instance.from_mask(m, float(s), label=self.config.label)
-            for m, s in zip(masks, scores, strict=True)
-            if m.any()
-        ]
-        found.sort(key=lambda inst: -inst.score)
-        return found
+        return detections_to_instances(
+            out["scores"].numpy(),
+            out["masks"].numpy(),
+            self.score_threshold,
+            self.mask_threshold,
+            self.config.label,
+        )
 
 
-register_segmenter("maskrcnn", MaskRCNNSegmenter)
+def learned_segmenter(weights: str | Path, **options):
+    """The Mask R-CNN segmenter of a model file: a ``.onnx`` export runs on onnxruntime
+    (:class:`pomona.segment2d.maskrcnn_onnx.OnnxMaskRCNNSegmenter`, no torch needed), anything
+    else is a torch checkpoint (:class:`MaskRCNNSegmenter`). ``options`` as theirs."""
+    if Path(weights).suffix.lower() == ".onnx":
+        from pomona.segment2d.maskrcnn_onnx import OnnxMaskRCNNSegmenter
+
+        return OnnxMaskRCNNSegmenter(weights, **options)
+    return MaskRCNNSegmenter(weights, **options)
+
+
+register_segmenter("maskrcnn", learned_segmenter)
 
 
 class CombinedSegmenter:
@@ -359,7 +402,7 @@ class CombinedSegmenter:
     neighbour).
 
     Args:
-        weights: the Mask R-CNN checkpoint.
+        weights: the Mask R-CNN checkpoint or ONNX export (:func:`learned_segmenter`).
         iou: a network instance whose mask IoU with a colour instance reaches this is the same
             fruit and is left out.
         rng: seeds the colour segmenter's K-means.
@@ -385,7 +428,7 @@ class CombinedSegmenter:
             raise InputError(f"iou must lie in (0, 1], got {iou}")
         self.iou = float(iou)
         self.color = ColorSegmenter(rng=rng, **color_options)
-        self.learned = MaskRCNNSegmenter(weights, score_threshold=score_threshold, threads=threads)
+        self.learned = learned_segmenter(weights, score_threshold=score_threshold, threads=threads)
 
     def segment(self, color: np.ndarray, depth_m: np.ndarray | None = None) -> list[Instance]:
         """Instances by descending score."""
