@@ -194,3 +194,27 @@ def test_fruit_without_usable_depth_is_placed_by_its_outline():
     np.testing.assert_allclose(
         placed.center / np.linalg.norm(placed.center), est.center / np.linalg.norm(est.center)
     )
+
+
+def test_patch_too_small_to_place_the_sphere_states_it_cannot_size_it():
+    """A few noisy pixels of a fruit seen through a hole in the leaves: the centre goes a radius
+    behind them along their ray, the diameter is stated as uncertain by at least a radius, and
+    the frame's fruit sizes then size it."""
+    from pomona.sizing import shrink_to_population
+
+    rng = np.random.default_rng(0)
+    ids, depth = render_spheres([((0.0, 0.0, 1.2), 0.04)])
+    hole = np.zeros_like(ids, bool)
+    hole[209:215, 253:259] = True
+    depth[~hole & (ids == 1)] = 0.9  # a leaf in front of the rest
+    noisy = np.where(hole, depth + rng.normal(0.0, 0.003, depth.shape), depth)
+    est = measure_fruit_rgbd(hole, noisy, CAM, rng=rng)
+    assert est is not None and est.method == "sphere+ray"
+    assert est.diameter_std >= est.radius
+    pts = CAM.backproject(noisy, hole)
+    front = np.median(pts, axis=0)
+    assert np.linalg.norm(est.center) == pytest.approx(np.linalg.norm(front) + est.radius)
+    good = [_estimate(d, 0.001) for d in (0.079, 0.080, 0.081, 0.080, 0.082)]
+    placed = shrink_to_population([*good, est], points=[np.zeros((0, 3))] * 5 + [pts])[-1]
+    assert abs(placed.diameter - 0.080) < 0.002
+    assert np.linalg.norm(placed.center - (0.0, 0.0, 1.2)) < 0.006

@@ -459,9 +459,12 @@ def measure_fruit_rgbd(
         if float(np.linalg.norm(c_se)) > r:
             # A patch too small to place the sphere: the centre is a radius behind the middle
             # of what is seen, along its viewing ray (uncertain by about a radius laterally).
+            # Nor can it size the sphere (centre and radius of a small cap move together): its
+            # diameter is uncertain by about a radius too, so the frame's fruit sizes decide.
             anchor = np.median(points, axis=0)
             center = anchor + r * anchor / np.linalg.norm(anchor)
             c_se = np.full(3, r / math.sqrt(3))
+            d_se = math.hypot(d_se, r)
             method = "sphere+ray"
         dist = float(np.linalg.norm(center))
         area_full = math.pi * (intrinsics.fx * r / max(dist - r, 1e-6)) ** 2
