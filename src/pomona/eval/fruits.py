@@ -95,6 +95,11 @@ class FruitMetrics:
         return self.split_correct / self.split_pairs if self.split_pairs else float("nan")
 
     @property
+    def split_missed(self) -> int:
+        """Pairs neither split nor merged: a fruit of them not found (or with too poor a mask)."""
+        return self.split_pairs - self.split_correct - self.split_merged
+
+    @property
     def separation_rate(self) -> float:
         """split / (split + merged): of the pairs found, the share split in two."""
         found = self.split_correct + self.split_merged
@@ -109,9 +114,8 @@ class FruitMetrics:
             f"{self.split_pairs} ({self.split_rate:.1%})"
         )
         if self.match == "mask":
-            missed = self.split_pairs - self.split_correct - self.split_merged
             text += (
-                f"; {self.split_merged} merged into one, {missed} with a fruit missed"
+                f"; {self.split_merged} merged into one, {self.split_missed} with a fruit missed"
                 f" (separation {self.separation_rate:.1%} of the pairs found)"
             )
         return text
@@ -126,7 +130,7 @@ class FruitMetrics:
                 "correct": self.split_correct,
                 "rate": self.split_rate,
                 "merged": self.split_merged,
-                "missed": self.split_pairs - self.split_correct - self.split_merged,
+                "missed": self.split_missed,
                 "separation_rate": self.separation_rate,
             },
         }
