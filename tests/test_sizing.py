@@ -218,3 +218,26 @@ def test_patch_too_small_to_place_the_sphere_states_it_cannot_size_it():
     placed = shrink_to_population([*good, est], points=[np.zeros((0, 3))] * 5 + [pts])[-1]
     assert abs(placed.diameter - 0.080) < 0.002
     assert np.linalg.norm(placed.center - (0.0, 0.0, 1.2)) < 0.006
+
+
+def test_stereo_noise_does_not_pull_the_centre_off_the_outline():
+    """D435-like depth: noise of 6 mm at 1.2 m, spatially correlated (blurred). The sphere fit's
+    covariance takes its points as independent and states its lateral centre far too well; the
+    outline places the fruit laterally to a fraction of a millimetre, and must not be outvoted
+    (mean lateral error 0.56 mm when the sphere's stated std was used as is, 0.28 mm now)."""
+    import cv2
+
+    errs = []
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        c = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.15, 0.15), rng.uniform(1.0, 1.4)])
+        r = rng.uniform(0.035, 0.045)
+        leaf = (c + np.array([rng.uniform(-1, 1) * r, 1.2 * r, -0.1]), 0.03)
+        ids, depth = render_spheres([(c, r), leaf])
+        noise = cv2.GaussianBlur(rng.normal(0.0, 1.0, depth.shape), (0, 0), 1.5)
+        noisy = depth + 0.006 * (noise / noise.std()) * (depth / 1.2) ** 2
+        est = measure_fruit_rgbd(ids == 1, noisy, CAM, rng=rng)
+        assert est.method == "silhouette+sphere"
+        d, u = est.center - c, c / np.linalg.norm(c)
+        errs.append(np.linalg.norm(d - (d @ u) * u))
+    assert np.mean(errs) < 0.0004

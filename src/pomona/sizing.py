@@ -38,6 +38,12 @@ log = logging.getLogger(__name__)
 # much better (median distance ratio): noisy depth (stereo) fits a wrong sphere about as well as
 # the right one, and then the outline is the better witness.
 MISFIT_RATIO = 0.5
+# When the outline's and the sphere's centres are weighed, the sphere's lateral position is not
+# taken as better known than this many times the RMS of its points' residuals: its covariance
+# treats them as independent, but stereo noise is spatially correlated and edge artefacts
+# (fattening, flying pixels) are systematic (on the D435 set its centre was 4.8 mm off
+# laterally, stated 0.5 mm; the outline's 1.4 mm).
+SPHERE_LATERAL_RMSE = 1.0
 
 # Shape-model uncertainty of an outline-based estimate, per unit of diameter and of the hidden
 # share of the outline (diameter and centre), and a floor on the centre's (metres).
@@ -336,10 +342,12 @@ def _fuse(o: _Outline, sph: SphereFit, sil: SilhouetteFit, cfg: SizingConfig):
     center = o.center * (1.0 + (r_f - o.radius) / float(np.linalg.norm(o.center)))
     # The sphere's own centre, moved to the fused radius, is a second witness of the centre:
     # combine the two by their uncertainties, axis by axis. A sphere's depth is biased by the
-    # sensor (sphere_floor), its lateral position much less; an outline only partly free is not
-    # quite a circle's, so its centre carries a shape error growing with the hidden part.
+    # sensor (sphere_floor), its lateral position less, though not better than its residual RMS
+    # (SPHERE_LATERAL_RMSE); an outline only partly free is not quite a circle's, so its centre
+    # carries a shape error growing with the hidden part.
     c_sph = sph.center + (r_f - sph.radius) * sph.center / np.linalg.norm(sph.center)
     floor = np.array([0.5, 0.5, 1.0]) * cfg.sphere_floor
+    floor[:2] = np.maximum(floor[:2], SPHERE_LATERAL_RMSE * float(sph.rmse))
     v_sph = np.hypot(np.asarray(sph.center_std, float), floor) ** 2
     lateral = float(np.linalg.norm(center)) * sil.tan_center_std + FUSION_LATERAL_SHAPE * r_f * (
         1.0 - sil.free_fraction
