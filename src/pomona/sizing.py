@@ -146,7 +146,8 @@ class FruitEstimate:
             it), each with "+prior" where the frame's fruit sizes moved it.
         n_points: 3D points of the fruit.
         silhouette: the cone fit, if one was possible.
-        sphere: the 3D sphere fit, if one was possible (and used).
+        sphere: the 3D sphere fit, if one was possible (None for a "silhouette+size" estimate:
+            its points are no surface).
         depth_free: located by the outline alone, so that its distance follows its size (a
             larger fruit of the same outline is proportionally farther).
     """
