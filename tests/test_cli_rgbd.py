@@ -178,7 +178,8 @@ def test_evaluate_writes_metrics(evaluation, capsys):
     assert set(ev["overall"]) >= METRIC_KEYS
     assert ev["by_occlusion"] and all(set(g) >= METRIC_KEYS for g in ev["by_occlusion"].values())
     assert sum(g["n_true"] for g in ev["by_occlusion"].values()) == ev["overall"]["n_true"]
-    assert "split" in ev
+    assert {"pairs", "correct", "merged", "missed", "separation_rate"} <= set(ev["split"])
+    assert ev["split"]["pairs"] == sum(ev["split"][k] for k in ("correct", "merged", "missed"))
     assert re.search(r"^all\s+\d+", table, re.M) and "radius RMSE" in table
     rc, stdout, _ = _run(capsys, ["evaluate", out, "--truth", out / "nope.json"])
     assert rc == 2
@@ -216,6 +217,14 @@ def test_single_frame_with_intrinsics_file(synth_seq, tmp_path, capsys):
     # The same frame through the evaluation (truth of the whole sequence, one frame estimated).
     rc, _, err = _run(capsys, ["evaluate", out, "--truth", synth_seq / "truth.json"])
     assert rc == 0, err
+
+
+def test_output_folder_that_cannot_be_made_is_a_clear_error(synth_seq, tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    rc, _stdout, err = _run(capsys, ["rgbd", synth_seq, "--out", blocker / "run", "--quiet"])
+    assert rc == 2 and "pomona rgbd: error:" in err and "a_file" in err
+    assert "Traceback" not in err
 
 
 def test_single_frame_with_preset(tmp_path, capsys):

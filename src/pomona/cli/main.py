@@ -2,7 +2,8 @@
 
 Each subcommand module defines ``register(subparsers)`` that adds its parser and sets
 ``func=run`` where ``run(args) -> int`` returns the exit code. Errors derived from
-:class:`pomona.errors.PomonaError` become a one-line message on stderr and exit code 2.
+:class:`pomona.errors.PomonaError`, and files or folders that cannot be read or written
+(``OSError``), become a one-line message on stderr and exit code 2.
 """
 
 from __future__ import annotations
@@ -65,6 +66,16 @@ def main(argv: list[str] | None = None) -> int:
         with contextlib.suppress(OSError):
             sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - replaces the closed pipe
         return 0
+    except OSError as exc:
+        # A file or folder the command could not read or write (a read-only or full disk, a
+        # path through a file, no permission): say which, without a traceback.
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        print(
+            f"pomona {args.command}: error: {exc.strerror or exc}{where}; check the paths "
+            "given and that their folders can be written",
+            file=sys.stderr,
+        )
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover
