@@ -97,4 +97,8 @@ def run(args: argparse.Namespace) -> int:
         if bar is not None:
             bar.close()
     print(f"trained on {len(samples)} labelled images; model in {path}")
+    print(
+        f"use it: pomona rgbd SEQ --segmenter maskrcnn --weights {path} --out RUN; without "
+        f"torch: pomona export {path} --out {path.with_suffix('.onnx')} --size WIDTHxHEIGHT"
+    )
     return 0
