@@ -26,11 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_rgbd import SETS
+from bench_rgbd import make_sets
 from pomona.io.rgbd import read_rgbd_sequence
 from pomona.segment2d import make_segmenter
 from pomona.segment2d.maskrcnn_onnx import export_onnx
-from pomona.synth.dataset import RGBDDatasetSpec, write_rgbd_dataset
 
 KINDS = ("kinect-apple", "azure-apple")
 
@@ -46,22 +45,7 @@ def main() -> None:
         f" {'export s':>8} {'MB':>5}  agreement"
     )
     with tempfile.TemporaryDirectory() as tmp:
-        for name, sensor, res, species, cultivars, light, seed, frames in SETS:
-            if name not in KINDS:
-                continue
-            folder = Path(tmp) / name
-            write_rgbd_dataset(
-                folder,
-                RGBDDatasetSpec(
-                    frames=frames,
-                    sensor=sensor,
-                    seed=seed,
-                    species=species,
-                    cultivars=cultivars,
-                    lighting=light,
-                    resolution=res,
-                ),
-            )
+        for name, folder in make_sets(Path(tmp), quick=False, names=KINDS):
             loaded = [ref.load() for ref in read_rgbd_sequence(folder)]
             h, w = loaded[0].color.shape[:2]
             onnx_path = Path(tmp) / f"{name}.onnx"

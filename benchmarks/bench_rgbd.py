@@ -81,9 +81,14 @@ class TruthMasks:
         return [Instance.from_mask(ids == k, 1.0) for k in np.unique(ids) if k > 0]
 
 
-def make_sets(root: Path, quick: bool, seed_offset: int = 0) -> list[tuple[str, Path]]:
+def make_sets(
+    root: Path, quick: bool, seed_offset: int = 0, names: tuple[str, ...] | None = None
+) -> list[tuple[str, Path]]:
+    """Write the sets (those of ``names``, default all) under ``root``: (name, folder) each."""
     out = []
     for name, sensor, res, species, cultivars, light, seed, frames in SETS:
+        if names is not None and name not in names:
+            continue
         d = root / name
         spec = RGBDDatasetSpec(
             frames=2 if quick else frames,

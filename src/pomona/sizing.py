@@ -273,7 +273,7 @@ def _outline_reading(
 def _one_surface(points: np.ndarray, cfg: SizingConfig) -> bool:
     """Whether (N, 3) points could be one fruit's seen surface: their distances from the camera
     spread (1.4826 MAD) over less than the largest admissible radius."""
-    dist = np.sqrt(np.einsum("ij,ij->i", points, points))
+    dist = distances(points, np.zeros(3))
     spread = 1.4826 * float(median(np.abs(dist - median(dist)))) if len(dist) else np.inf
     return spread < cfg.prior.radius_bounds[1]
 
