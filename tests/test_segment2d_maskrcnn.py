@@ -242,6 +242,8 @@ def test_onnx_export_runs_without_torch_and_finds_the_same(trained, tmp_path, ca
     by_torch = make_segmenter("maskrcnn", weights=str(path), threads=1)
     by_onnx = make_segmenter("maskrcnn", weights=str(onnx_path), threads=1)
     assert isinstance(by_onnx, OnnxMaskRCNNSegmenter)
+    # A sequence makes a segmenter per frame: the session is made once.
+    assert make_segmenter("maskrcnn", weights=str(onnx_path), threads=1).session is by_onnx.session
     for img, depth, _discs in frames:
         a, b = by_torch.segment(img, depth), by_onnx.segment(img, depth)
         assert len(a) == len(b) >= 2

@@ -97,6 +97,34 @@ def export_onnx(
     return out
 
 
+_SESSIONS: dict[tuple, tuple] = {}
+
+
+def _cached_session(ort, path: Path, threads: int | None):
+    """(session, config, (height, width)) of an export, made once per process while the file
+    and the thread count are unchanged (a sequence makes one segmenter per frame, and a session
+    takes about half a second to make)."""
+    st = path.stat()
+    key = (str(path.resolve()), st.st_mtime_ns, st.st_size, threads)
+    if key not in _SESSIONS:
+        opts = ort.SessionOptions()
+        opts.log_severity_level = 3  # errors only: it warns on every run about dynamic shapes
+        if threads is not None:
+            opts.intra_op_num_threads = int(threads)
+        try:
+            session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own kinds for corrupt files
+            raise InputError(f"{path} is not a readable ONNX model: {exc}") from exc
+        meta = session.get_modelmeta().custom_metadata_map
+        if meta.get("pomona.format") != ONNX_FORMAT:
+            raise InputError(f"{path} is not a pomona Mask R-CNN export (`pomona export`)")
+        config = MaskRCNNConfig.from_dict(json.loads(meta["pomona.config"]))
+        size = (int(meta["pomona.height"]), int(meta["pomona.width"]))
+        _SESSIONS.clear()  # one model at a time
+        _SESSIONS[key] = (session, config, size)
+    return _SESSIONS[key]
+
+
 class OnnxMaskRCNNSegmenter:
     """Fruit instances from an exported Mask R-CNN (:func:`export_onnx`) on onnxruntime
     (:class:`pomona.segment2d.Segmenter`).
@@ -129,19 +157,7 @@ class OnnxMaskRCNNSegmenter:
         path = Path(weights)
         if not path.is_file():
             raise InputError(f"ONNX model {path} not found (make one with `pomona export`)")
-        opts = ort.SessionOptions()
-        opts.log_severity_level = 3  # errors only: it warns on every run about dynamic shapes
-        if threads is not None:
-            opts.intra_op_num_threads = int(threads)
-        try:
-            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own kinds for corrupt files
-            raise InputError(f"{path} is not a readable ONNX model: {exc}") from exc
-        meta = self.session.get_modelmeta().custom_metadata_map
-        if meta.get("pomona.format") != ONNX_FORMAT:
-            raise InputError(f"{path} is not a pomona Mask R-CNN export (`pomona export`)")
-        self.config = MaskRCNNConfig.from_dict(json.loads(meta["pomona.config"]))
-        self.size = (int(meta["pomona.height"]), int(meta["pomona.width"]))
+        self.session, self.config, self.size = _cached_session(ort, path, threads)
         self.path = path
         self.score_threshold = float(score_threshold)
         self.mask_threshold = float(mask_threshold)
