@@ -116,6 +116,31 @@ def test_reader_errors(tmp_path):
         read_rgbd_sequence(root)
 
 
+def test_rle_counts_scan_only_the_box_yet_equal_the_plain_runs():
+    """Counts from the mask's bounding box equal the plain run lengths of the column-major
+    pixels, for blobs anywhere (touching the borders, as tall as the mask, at its last pixel),
+    scattered pixels, and empty and full masks."""
+    import itertools
+
+    def plain(m):
+        runs = [len(list(g)) for _, g in itertools.groupby(m.ravel(order="F"))]
+        return [0, *runs] if m.size and m.ravel(order="F")[0] else runs or [0]
+
+    rng = np.random.default_rng(7)
+    for _ in range(3000):
+        h, w = (int(v) for v in rng.integers(1, 10, 2))
+        m = np.zeros((h, w), bool)
+        kind = rng.integers(0, 4)
+        if kind == 0:
+            m = rng.random((h, w)) < rng.random()
+        elif kind == 1:
+            y, x = rng.integers(0, h), rng.integers(0, w)
+            m[y : y + rng.integers(1, 5), x : x + rng.integers(1, 5)] = True
+        elif kind == 2:
+            m[:, rng.integers(0, w) :] = True
+        assert mask_to_rle_counts(m) == plain(m), m.astype(int)
+
+
 def test_rle_roundtrip_and_polygons():
     rng = np.random.default_rng(3)
     for _ in range(20):

@@ -28,18 +28,39 @@ CATEGORY_IDS = {c["name"]: c["id"] for c in CATEGORIES}
 
 # --- RLE -----------------------------------------------------------------------------------------
 def mask_to_rle_counts(mask: np.ndarray) -> list[int]:
-    """Uncompressed COCO RLE counts of an (H, W) bool mask (column-major, zeros first)."""
+    """Uncompressed COCO RLE counts of an (H, W) bool mask (column-major, zeros first).
+
+    Only the mask's bounding box is scanned: a fruit's mask is a small part of its frame."""
     m = np.asarray(mask, dtype=bool)
     if m.ndim != 2:
         raise InputError(f"mask must be 2D, got shape {m.shape}")
-    flat = m.ravel(order="F").astype(np.int8)
-    if flat.size == 0:
+    h = m.shape[0]
+    if m.size == 0:
         return [0]
-    change = np.nonzero(np.diff(flat))[0] + 1
-    bounds = np.concatenate([[0], change, [flat.size]])
-    runs = np.diff(bounds).tolist()
-    if flat[0] == 1:
-        runs = [0, *runs]
+    rows = np.flatnonzero(m.any(axis=1))
+    if rows.size == 0:
+        return [m.size]
+    cols = np.flatnonzero(m.any(axis=0))
+    y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    hc = y1 - y0
+    # The box's columns, each followed (unless the box is the mask's full height) by one zero
+    # that stands for the gap of h - hc zeros (below the box in this column, above it in the
+    # next) before the next column's part.
+    step = hc + (1 if hc < h else 0)
+    padded = np.zeros((step, x1 - x0), np.int8)
+    padded[:hc] = m[y0:y1, x0:x1]
+    flat = np.concatenate([padded.ravel(order="F"), [0]])  # and what follows the box
+    k = np.flatnonzero(np.diff(flat)) + 1  # changes, as indices into ``flat``
+    # ... as indices into the whole column-major mask (the box may end where the mask does).
+    change = (x0 + k // step) * h + y0 + k % step
+    change = change[change < m.size]
+    if flat[0]:
+        change = np.concatenate([[x0 * h + y0], change])
+    bounds = np.concatenate([[0], change, [m.size]])
+    runs = np.diff(bounds)
+    if runs[0] == 0:  # the first pixel is the mask's: counts start with a run of 0 zeros
+        runs = runs[1:]
+        return [0, *(int(r) for r in runs)]
     return [int(r) for r in runs]
 
 

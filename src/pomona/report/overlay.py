@@ -45,21 +45,26 @@ def draw_fruits(
     img = np.ascontiguousarray(color.copy())
     if f > 1:
         img = cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_NEAREST)
-        masks = [
-            cv2.resize(m.astype(np.uint8), None, fx=f, fy=f, interpolation=cv2.INTER_NEAREST)
-            for m in masks
-        ]
     h, w = img.shape[:2]
     th = thickness or max(1, round(max(h, w) / 500))
     scale = max(0.35, max(h, w) / 2000)
     for k, (m, text) in enumerate(zip(masks, labels, strict=True)):
         rgb = tuple(int(c) for c in _PALETTE[k % len(_PALETTE)])
-        contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        cv2.drawContours(img, contours, -1, rgb, th)
-        ys, xs = np.nonzero(m)
-        if len(xs) == 0:
+        m8 = np.asarray(m, np.uint8)
+        x, y, bw, bh = cv2.boundingRect(m8)
+        if bw == 0:
             continue
-        org = (int(xs.min()), max(int(ys.min()) - 3, 10))
+        # Only the mask's box (and a pixel around it), enlarged like the frame: the same
+        # outline as the whole enlarged mask's, at a fraction of the cost.
+        x0, y0 = max(x - 1, 0), max(y - 1, 0)
+        box = m8[y0 : y + bh + 1, x0 : x + bw + 1]
+        if f > 1:
+            box = cv2.resize(box, None, fx=f, fy=f, interpolation=cv2.INTER_NEAREST)
+        contours, _ = cv2.findContours(
+            box, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=(f * x0, f * y0)
+        )
+        cv2.drawContours(img, contours, -1, rgb, th)
+        org = (f * x, max(f * y - 3, 10))
         cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), th + 2, cv2.LINE_AA)
         cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, rgb, th, cv2.LINE_AA)
     return img
