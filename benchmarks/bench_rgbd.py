@@ -14,6 +14,10 @@ Two segmenters feed the same 3D stages:
 * ``paper``: the true masks sized as the pomegranate paper does (a RANSAC sphere on each fruit's
   clustered points; no outline, no population prior): the sizing stage's baseline.
 
+Split: of the touching or overlapping truth pairs, those found as two estimates; then how many
+were merged into one estimate and the separation rate, split / (split + merged) (the rest had a
+fruit missed).
+
 Speed: per-stage time per frame (median), one core (``OMP_NUM_THREADS=1`` is set below), for the
 set's frames and for one Kinect v2 frame at its colour resolution, 1920x1080. Manifold OPTICS is
 compared with scikit-learn's ``OPTICS(metric="precomputed")`` on the same geodesic distances over
