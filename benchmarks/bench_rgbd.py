@@ -6,7 +6,7 @@ Kinect v2 (512x424 registered), Azure Kinect (1280x720) and RealSense D435 (640x
 and 1.5 m, cloudy and sunny light. Every fruit counts that shows at least 10 % of its silhouette
 and 20 pixels (``pomona evaluate``'s default); occlusion classes easy / common / hard.
 
-Three 2D stages feed the same 3D stages (four more rows with --maskrcnn):
+Three 2D stages feed the same 3D stages (two more with ``--maskrcnn``, below):
 
 * ``color``: the default colour segmenter: the whole road as a user runs it;
 * ``truth``: the true instance masks: what the 3D stages (frustum, clustering, sizing) do when
