@@ -312,14 +312,26 @@ def load_checkpoint(path: str | Path):
 _LOADED: dict[tuple, tuple] = {}
 
 
+def file_key(path: Path) -> tuple:
+    """What identifies a model file's contents for a per-process cache: its resolved path,
+    modification time and size (OSError if it cannot be read)."""
+    st = path.stat()
+    return (str(path.resolve()), st.st_mtime_ns, st.st_size)
+
+
+def check_thresholds(score_threshold: float, mask_threshold: float) -> None:
+    """InputError unless 0 <= score_threshold <= 1 and 0 < mask_threshold < 1."""
+    if not 0 <= score_threshold <= 1 or not 0 < mask_threshold < 1:
+        raise InputError("score_threshold must lie in [0, 1] and mask_threshold in (0, 1)")
+
+
 def _cached_model(path: Path):
     """(model, config) of a checkpoint, loaded once per process while the file is unchanged (a
     sequence makes one segmenter per frame)."""
     try:
-        st = path.stat()
+        key = file_key(path)
     except OSError:
         return load_checkpoint(path)[:2]  # raises its error for a missing file
-    key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
     if key not in _LOADED:
         model, cfg, _ = load_checkpoint(path)
         _LOADED.clear()  # one model at a time
@@ -349,8 +361,7 @@ class MaskRCNNSegmenter:
         mask_threshold: float = 0.5,
         threads: int | None = None,
     ) -> None:
-        if not 0 <= score_threshold <= 1 or not 0 < mask_threshold < 1:
-            raise InputError("score_threshold must lie in [0, 1] and mask_threshold in (0, 1)")
+        check_thresholds(score_threshold, mask_threshold)
         try:
             import torch
         except ImportError as exc:

@@ -25,7 +25,9 @@ from pomona.io.atomic import atomic_path
 from pomona.segment2d.base import Instance, check_inputs
 from pomona.segment2d.maskrcnn import (
     MaskRCNNConfig,
+    check_thresholds,
     detections_to_instances,
+    file_key,
     input_array,
     load_checkpoint,
     native_scale,
@@ -104,8 +106,7 @@ def _cached_session(ort, path: Path, threads: int | None):
     """(session, config, (height, width)) of an export, made once per process while the file
     and the thread count are unchanged (a sequence makes one segmenter per frame, and a session
     takes about half a second to make)."""
-    st = path.stat()
-    key = (str(path.resolve()), st.st_mtime_ns, st.st_size, threads)
+    key = (*file_key(path), threads)
     if key not in _SESSIONS:
         opts = ort.SessionOptions()
         opts.log_severity_level = 3  # errors only: it warns on every run about dynamic shapes
@@ -146,8 +147,7 @@ class OnnxMaskRCNNSegmenter:
         mask_threshold: float = 0.5,
         threads: int | None = None,
     ) -> None:
-        if not 0 <= score_threshold <= 1 or not 0 < mask_threshold < 1:
-            raise InputError("score_threshold must lie in [0, 1] and mask_threshold in (0, 1)")
+        check_thresholds(score_threshold, mask_threshold)
         try:
             import onnxruntime as ort
         except ImportError as exc:
