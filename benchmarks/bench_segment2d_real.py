@@ -1,12 +1,13 @@
 """Colour segmenter on real orchard photographs (AppleBBCH81 validation split, boxes only).
 
-Runs :class:`pomona.segment2d.ColorSegmenter` over the images, matches instance boxes to the
+Runs :class:`pomona.segment2d.ColorSegmenter` (or a trained Mask R-CNN, alone or added to the
+colour instances) over the images, matches instance boxes to the
 annotated apple boxes at IoU >= 0.5 and prints precision, recall, F1 (at the segmenter's own
 ``min_score``, and the best F1 along the ranking), all-point AP, overall and by COCO box size,
 and the time per image.
 
-    python benchmarks/bench_segment2d_real.py [--data PATH] [--limit N] [--out PNG]
-        [--set FIELD=VALUE ...] [--overlays DIR]
+    python benchmarks/bench_segment2d_real.py [--data PATH] [--images A:B] [--limit N] [--out PNG]
+        [--set FIELD=VALUE ...] [--overlays DIR] [--segmenter maskrcnn|color+maskrcnn --weights M]
 
 The data is read from ``../shared/data/applebbch81-val`` (beside the repository) unless --data says
 otherwise; it is never copied into the repository.
@@ -88,11 +89,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--overlays", type=Path, default=None, help="write overlay JPEGs here")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument(
-        "--maskrcnn",
-        metavar="MODEL_PT",
+        "--segmenter",
+        choices=["color", "maskrcnn", "color+maskrcnn"],
+        default="color",
+        help="which segmenter (the learned ones need --weights)",
+    )
+    ap.add_argument(
+        "--weights",
+        metavar="MODEL",
         default=None,
-        help="measure this trained Mask R-CNN (`pomona train`) instead of the colour segmenter "
-        "(the photographs have no depth: its depth colormap is black)",
+        help="a trained Mask R-CNN (`pomona train`'s model.pt or its .onnx export); the "
+        "photographs have no depth: an RGB-D model sees a black depth colormap",
+    )
+    ap.add_argument(
+        "--images",
+        default=":",
+        metavar="A:B",
+        help="the images A..B-1 in the file's order (default all; train_real.py trains on :92, "
+        "so measure its model on 92:)",
     )
     args = ap.parse_args(argv)
 
@@ -100,16 +114,29 @@ def main(argv: list[str] | None = None) -> int:
         print(f"no data at {args.data} (instances_val.json missing); give --data")
         return 1
     paths, truths = load_coco(args.data)
+    a, _, b = args.images.partition(":")
+    chosen = slice(int(a) if a else None, int(b) if b else None)
+    paths, truths = paths[chosen], truths[chosen]
     if args.limit > 0:
         paths, truths = paths[: args.limit], truths[: args.limit]
-    if args.maskrcnn:
-        from pomona.segment2d.maskrcnn import MaskRCNNSegmenter
-
-        seg = MaskRCNNSegmenter(args.maskrcnn)
-        thr = seg.score_threshold
-    else:
-        seg = ColorSegmenter(rng=args.seed, **parse_overrides(args.set))
+    color_options = parse_overrides(args.set)
+    if args.segmenter == "color":
+        seg = ColorSegmenter(rng=args.seed, **color_options)
         thr = seg.config.min_score
+    else:
+        if args.weights is None:
+            print(f"--segmenter {args.segmenter} needs --weights MODEL")
+            return 1
+        from pomona.segment2d.maskrcnn import CombinedSegmenter, learned_segmenter
+
+        # Keep low-scoring detections for the PR curve and AP; P/R/F1 at the usual 0.5.
+        if args.segmenter == "maskrcnn":
+            seg = learned_segmenter(args.weights, score_threshold=0.05)
+        else:
+            seg = CombinedSegmenter(
+                args.weights, score_threshold=0.05, rng=args.seed, **color_options
+            )
+        thr = 0.5
     if args.overlays is not None:
         args.overlays.mkdir(parents=True, exist_ok=True)
 
@@ -125,8 +152,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.overlays is not None:
             cv2.imwrite(str(args.overlays / (path.stem + ".jpg")), draw_overlay(rgb, inst, truth))
 
-    print(f"AppleBBCH81 val: {len(paths)} images, {sum(len(t) for t in truths)} apple boxes")
-    print(f"config: {dataclasses.asdict(seg.config)}")
+    print(
+        f"AppleBBCH81 val [{args.images}]: {len(paths)} images, "
+        f"{sum(len(t) for t in truths)} apple boxes; segmenter {args.segmenter}"
+    )
+    config = seg.color.config if args.segmenter == "color+maskrcnn" else seg.config
+    print(f"config: {dataclasses.asdict(config)}")
     print()
     header = (
         f"{'size':<8}{'truths':>7}{'dets':>6}{'P':>7}{'R':>7}{'F1':>7}"
@@ -162,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     plot_pr_curve(
         {k: v for k, v in results.items() if v.n_true > 0},
         out,
-        title="Colour segmenter, AppleBBCH81 val (box IoU >= 0.5)",
+        title=f"{args.segmenter} segmenter, AppleBBCH81 val (box IoU >= 0.5)",
     )
     print(f"PR curve: {out}")
     return 0

@@ -10,6 +10,7 @@ from pomona.cli.main import main
 from pomona.errors import InputError
 from pomona.io.coco import (
     decode_rle,
+    ellipse_in_box,
     encode_rle,
     mask_to_polygons,
     mask_to_rle_counts,
@@ -159,6 +160,21 @@ def test_rle_roundtrip_and_polygons():
     disk = (xx - 40) ** 2 + (yy - 30) ** 2 < 20**2
     back = polygons_to_mask(mask_to_polygons(disk), 60, 80)
     assert (back & disk).sum() / (back | disk).sum() > 0.95
+
+
+def test_ellipse_in_box_fills_the_box_as_a_round_fruit_would():
+    m = ellipse_in_box([10.0, 20.0, 30.0, 40.0], 100, 120)
+    vv, uu = np.nonzero(m)
+    # The box it spans is the given one (pixel-edge coordinates), its area the ellipse's.
+    assert (uu.min(), uu.max() + 1, vv.min(), vv.max() + 1) == (10, 40, 20, 60)
+    assert abs(m.sum() - np.pi * 15 * 20) < 0.02 * np.pi * 15 * 20
+    assert not m[20, 10] and not m[59, 39] and m[40, 25]  # corners out, centre in
+    # Cut by the image's edge; degenerate and outside boxes give no pixels or one.
+    edge = ellipse_in_box([-15.0, -15.0, 30.0, 30.0], 50, 50)
+    assert edge.any() and not edge[20:, :].any() and not edge[:, 20:].any()
+    assert not ellipse_in_box([5.0, 5.0, 0.0, 4.0], 20, 20).any()
+    assert not ellipse_in_box([30.0, 30.0, 4.0, 4.0], 20, 20).any()
+    assert ellipse_in_box([5.2, 5.2, 0.3, 0.3], 20, 20).sum() == 1
 
 
 def _tree_hash(root: Path) -> dict:

@@ -210,6 +210,34 @@ def test_coco_file_as_training_data(tmp_path):
         assert (m & d).sum() / (m | d).sum() > 0.9
 
 
+def test_box_only_coco_labels_train_on_the_ellipse_in_each_box(tmp_path, caplog):
+    frames = _write_sequence(tmp_path / "seq", n=1)
+    img, _depth, discs = frames[0]
+    write_color_png(tmp_path / "coco" / "a.png", img)
+    anns = []
+    for k, d in enumerate(discs, start=1):
+        vv, uu = np.nonzero(d)
+        box = [float(uu.min()), float(vv.min()), float(np.ptp(uu) + 1), float(np.ptp(vv) + 1)]
+        anns.append({"id": k, "image_id": 1, "category_id": 1, "bbox": box, "segmentation": []})
+    anns.append(
+        {"id": 9, "image_id": 1, "category_id": 1, "bbox": [0, 0, 0, 0], "segmentation": []}
+    )
+    doc = {
+        "images": [{"id": 1, "file_name": "a.png", "width": SIDE, "height": SIDE}],
+        "annotations": anns,
+        "categories": [{"id": 1, "name": "apple"}],
+    }
+    (tmp_path / "coco" / "instances.json").write_text(json.dumps(doc))
+    with caplog.at_level("WARNING"):
+        (s,) = load_samples([tmp_path / "coco" / "instances.json"])
+    assert "2 annotations have a box but no mask" in caplog.text
+    assert "annotation 9 has neither a mask nor a box" in caplog.text
+    _color, _d, masks = s.load()
+    assert len(masks) == 2  # the empty one is left out, not a target of no pixels
+    for m, d in zip(masks, discs, strict=True):
+        assert (m & d).sum() / (m | d).sum() > 0.9  # a disc's box holds the disc
+
+
 def test_cli_train_then_rgbd_with_the_model(trained, tmp_path, capsys):
     root, path, _frames = trained
     out = tmp_path / "m"

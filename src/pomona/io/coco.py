@@ -173,6 +173,28 @@ def polygons_to_mask(polys: list[list[float]], height: int, width: int) -> np.nd
     return m.astype(bool)
 
 
+def ellipse_in_box(bbox_xywh, height: int, width: int) -> np.ndarray:
+    """(H, W) bool mask of the ellipse inscribed in a COCO box ``[x, y, w, h]`` (pixel-edge
+    coordinates): the stand-in mask of a round fruit labelled with a box only. Pixels whose
+    centres fall inside the ellipse; at least the box's centre pixel for a box under a pixel."""
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    m = np.zeros((height, width), bool)
+    if not (w > 0 and h > 0):
+        return m
+    u0, u1 = max(int(np.floor(x)), 0), min(int(np.ceil(x + w)), width)
+    v0, v1 = max(int(np.floor(y)), 0), min(int(np.ceil(y + h)), height)
+    if u0 >= u1 or v0 >= v1:
+        return m
+    vv, uu = np.mgrid[v0:v1, u0:u1] + 0.5
+    inside = ((uu - (x + w / 2)) / (w / 2)) ** 2 + ((vv - (y + h / 2)) / (h / 2)) ** 2 <= 1.0
+    m[v0:v1, u0:u1] = inside
+    if not inside.any():
+        cu = min(max(int(x + w / 2), 0), width - 1)
+        cv = min(max(int(y + h / 2), 0), height - 1)
+        m[cv, cu] = True
+    return m
+
+
 def mask_bbox_xywh(mask: np.ndarray) -> list[int]:
     vv, uu = np.nonzero(mask)
     if len(uu) == 0:

@@ -7,7 +7,8 @@ Training data, any mix of:
   scale) and ``DIR/instances/NAME.png`` (uint16, 0 = background, one id per fruit), which
   ``pomona synth rgbd`` writes;
 * **COCO instance files** (``instances.json`` with polygon or RLE masks, the images beside it or
-  under ``images/``), a user's own labelled photographs; depth, if any, as
+  under ``images/``), a user's own labelled photographs; an annotation with a box but no mask
+  (box-labelled datasets) is learnt as the ellipse inscribed in its box; depth, if any, as
   ``depth/STEM.png|tif|npy`` beside the file (millimetres unless ``depth_scale``), else the
   depth colormap is black.
 
@@ -151,13 +152,30 @@ def _sequence_samples(root: Path, depth_scale: float | None) -> list[TrainingSam
 
 
 def _coco_samples(path: Path, depth_scale: float | None, category: str | None):
-    from pomona.io.coco import read_coco
+    from pomona.io.coco import ellipse_in_box, read_coco
 
     images, anns = read_coco(path)
+    sizes = {im.id: (im.height, im.width) for im in images}
     by_image: dict[int, list[np.ndarray]] = {}
+    n_boxed = 0
     for a in anns:
-        if category is None or a.category == category:
-            by_image.setdefault(a.image_id, []).append(a.mask)
+        if category is not None and a.category != category:
+            continue
+        mask = a.mask
+        if not mask.any():
+            # Box-only labels (many orchard datasets): a round fruit's box holds its ellipse.
+            mask = ellipse_in_box(a.bbox_xywh, *sizes[a.image_id])
+            if not mask.any():
+                log.warning("%s: annotation %d has neither a mask nor a box, left out", path, a.id)
+                continue
+            n_boxed += 1
+        by_image.setdefault(a.image_id, []).append(mask)
+    if n_boxed:
+        log.warning(
+            "%s: %d annotations have a box but no mask; trained on the ellipse inscribed in each box",
+            path,
+            n_boxed,
+        )
     out = []
     for im in images:
         name = Path(im.file_name)
