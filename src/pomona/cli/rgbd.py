@@ -14,12 +14,18 @@ def register(subparsers) -> None:
         help="find, locate and size fruits in RGB-D frames",
         description=(
             "Find, locate and size the fruits in colour + registered depth frames. Give a sequence "
-            "folder (color/, depth/, intrinsics.json in Open3D's layout) or one frame with --color, "
+            "folder (color/, depth/, intrinsics.json in Open3D's layout), a RealSense recording "
+            "(.bag/.db3; needs pip install 'pomona[realsense]') or one frame with --color, "
             "--depth and --intrinsics. Writes OUT/fruits.json, OUT/fruits.csv, overlays, clouds "
             "and OUT/report.html; a rerun skips frames already done."
         ),
     )
-    p.add_argument("seq", nargs="?", help="RGB-D sequence folder")
+    p.add_argument(
+        "seq",
+        nargs="?",
+        help="RGB-D sequence folder, or a RealSense recording (.bag/.db3: its frames are "
+        "extracted into OUT/recording/ first, depth aligned to colour by the SDK)",
+    )
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--color", help="one colour image (PNG/JPEG)")
     p.add_argument("--depth", help="its registered depth (16-bit PNG/TIFF or NPY)")
@@ -68,6 +74,15 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--no-cluster", action="store_true", help="skip manifold OPTICS (same as --cluster never)"
+    )
+    p.add_argument(
+        "--every",
+        type=int,
+        default=1,
+        help="of a RealSense recording, every N-th frame (1: all)",
+    )
+    p.add_argument(
+        "--max-frames", type=int, default=None, help="of a RealSense recording, at most N frames"
     )
     p.add_argument("--redo", action="store_true", help="process frames already done again")
     p.add_argument("--seed", type=int, default=0, help="seed of the random parts (0)")
@@ -124,6 +139,7 @@ def frames_from_args(args: argparse.Namespace):
     """
     from pomona.camera import load_intrinsics_and_scale
     from pomona.errors import InputError
+    from pomona.io.realsense import is_recording
     from pomona.io.rgbd import (
         DEFAULT_DEPTH_SCALE,
         check_depth_scale,
@@ -138,6 +154,15 @@ def frames_from_args(args: argparse.Namespace):
         raise InputError(
             "give a sequence folder, or all of --color FILE --depth FILE --intrinsics FILE|PRESET"
         )
+    if args.seq and is_recording(args.seq):
+        if args.intrinsics or args.depth_scale is not None:
+            raise InputError(
+                "a RealSense recording holds its own intrinsics and depth units: drop "
+                "--intrinsics and --depth-scale"
+            )
+        return _extract(args), str(args.seq)
+    if args.every != 1 or args.max_frames is not None:
+        raise InputError("--every and --max-frames are for RealSense recordings (.bag/.db3)")
     if args.depth_scale is not None:
         check_depth_scale(args.depth_scale, "--depth-scale")
     intr, file_scale = (
@@ -151,6 +176,39 @@ def frames_from_args(args: argparse.Namespace):
         args.color, args.depth, intr, DEFAULT_DEPTH_SCALE if scale is None else scale
     )
     return [frame], str(args.color)
+
+
+def _extract(args: argparse.Namespace) -> list:
+    """The frames of a RealSense recording, extracted into OUT/recording/ (resumable)."""
+    from pathlib import Path
+
+    from pomona.io.realsense import extract_recording
+    from pomona.io.rgbd import read_rgbd_sequence
+
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=args.max_frames, unit="frame", desc="extract", file=sys.stderr)
+    try:
+        rec = extract_recording(
+            args.seq,
+            Path(args.out) / "recording",
+            every=args.every,
+            max_frames=args.max_frames,
+            progress=None if bar is None else (lambda _n, _name: bar.update(1)),
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    print(
+        f"{len(rec.names)} frame(s) of {args.seq} in {rec.root} ({rec.written} extracted, "
+        f"{rec.reused} already there)",
+        file=sys.stderr,
+    )
+    seq = read_rgbd_sequence(rec.root)
+    wanted = set(rec.names)
+    return [ref for ref in seq if ref.name in wanted]
 
 
 def run(args: argparse.Namespace) -> int:

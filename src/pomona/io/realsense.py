@@ -1,0 +1,218 @@
+"""Intel RealSense recordings in: a ``.bag`` / ``.db3`` file to a pomona RGB-D sequence folder.
+
+The RealSense Viewer (and ``rs.recorder``) records the colour and depth streams of a camera to one
+file: ROS 1 ``.bag`` (SDK before 2.56) or ROS 2 ``.db3`` (since). :func:`extract_recording` plays it
+back through the SDK (``pyrealsense2``, the ``realsense`` extra; on Linux it also needs the
+``libusb-1.0-0`` system library), aligns each depth frame to its colour frame with the SDK's own
+``rs.align`` (the depth camera's intrinsics and the depth-to-colour extrinsics in the file), and
+writes the pomona layout (:mod:`pomona.io.rgbd`): ``OUT/color/NAME.png``, ``OUT/depth/NAME.png``
+in the recording's own depth units (``depth_scale`` = 1 / depth units, e.g. 1000 for a D400's
+1 mm) and ``OUT/intrinsics.json`` of the colour camera. Frames are named by the colour frame's
+number (``frame_000123``); a frame already on disk is not written again, so an interrupted
+extraction resumes. The SDK's syncer pairs the streams' frames; it may leave the first frame set
+of a recording unpaired (it locks onto the streams with it), and that one is not extracted.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pomona.camera import CameraIntrinsics
+from pomona.errors import InputError
+from pomona.io.rgbd import write_color_png, write_depth_png, write_intrinsics
+
+log = logging.getLogger(__name__)
+
+__all__ = ["RECORDING_SUFFIXES", "ExtractedRecording", "extract_recording", "is_recording"]
+
+RECORDING_SUFFIXES = (".bag", ".db3")
+# Seconds to wait for the next frame set before asking the player whether it has finished.
+_WAIT_S = 2.0
+
+
+def is_recording(path: str | Path) -> bool:
+    """Whether ``path`` names a RealSense recording file (by its suffix)."""
+    return Path(path).suffix.lower() in RECORDING_SUFFIXES
+
+
+@dataclass(frozen=True)
+class ExtractedRecording:
+    """What :func:`extract_recording` wrote: the sequence folder, its frame names (in order),
+    how many were written now and how many were already there, the colour camera and the
+    depth scale (units per metre)."""
+
+    root: Path
+    names: tuple[str, ...]
+    written: int
+    reused: int
+    intrinsics: CameraIntrinsics
+    depth_scale: float
+
+
+def _sdk():
+    try:
+        import pyrealsense2 as rs
+    except ImportError as exc:
+        raise InputError(
+            "reading RealSense recordings needs pyrealsense2: pip install 'pomona[realsense]' "
+            f"(on Linux it also needs the libusb-1.0-0 system library): {exc}"
+        ) from exc
+    return rs
+
+
+def _rgb(frame, rs) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of a colour frame in any of the SDK's 8-bit RGB layouts."""
+    fmt = frame.get_profile().format()
+    a = np.asanyarray(frame.get_data())
+    if fmt == rs.format.rgb8:
+        return np.ascontiguousarray(a)
+    if fmt == rs.format.bgr8:
+        return np.ascontiguousarray(a[:, :, ::-1])
+    if fmt == rs.format.rgba8:
+        return np.ascontiguousarray(a[:, :, :3])
+    if fmt == rs.format.bgra8:
+        return np.ascontiguousarray(a[:, :, 2::-1])
+    raise InputError(
+        f"RealSense colour stream in format {fmt}: record colour as RGB8 or BGR8 (the Viewer's "
+        "default) to use it here"
+    )
+
+
+def _intrinsics(profile) -> CameraIntrinsics:
+    i = profile.as_video_stream_profile().get_intrinsics()
+    if any(abs(float(c)) > 1e-6 for c in i.coeffs):
+        log.warning(
+            "the colour camera has lens distortion %s (%s); pomona's camera is a pinhole, so "
+            "points far from the image centre are placed slightly off",
+            list(i.coeffs),
+            i.model,
+        )
+    return CameraIntrinsics(
+        fx=float(i.fx),
+        fy=float(i.fy),
+        cx=float(i.ppx),
+        cy=float(i.ppy),
+        width=int(i.width),
+        height=int(i.height),
+    )
+
+
+def extract_recording(
+    path: str | Path,
+    out: str | Path,
+    *,
+    every: int = 1,
+    max_frames: int | None = None,
+    progress: Callable[[int, str], None] | None = None,
+) -> ExtractedRecording:
+    """Write a RealSense recording's frames as a pomona RGB-D sequence folder (module docstring).
+
+    Args:
+        path: the ``.bag`` or ``.db3`` file.
+        out: the sequence folder to write (created).
+        every: keep every ``every``-th frame set (1: all; a 30 fps recording of a slow walk
+            past a tree repeats itself).
+        max_frames: stop after this many kept frames (None: to the end).
+        progress: called with (frames kept so far, name) after each kept frame.
+
+    Raises:
+        InputError: a missing or unreadable file, no colour or no depth stream in it, no frames,
+            a colour format other than 8-bit RGB/BGR(A), or ``pyrealsense2`` not installed.
+    """
+    path, out = Path(path), Path(out)
+    if every < 1 or (max_frames is not None and max_frames < 1):
+        raise InputError(f"every ({every}) and max_frames ({max_frames}) must be at least 1")
+    if not path.is_file():
+        raise InputError(f"RealSense recording {path} does not exist")
+    if not is_recording(path):
+        raise InputError(f"{path}: a RealSense recording ends in .bag or .db3")
+    rs = _sdk()
+    try:
+        device = rs.context().load_device(str(path))
+        player = device.as_playback()
+        # Every frame, as fast as they are taken (set before the first is played, or the player
+        # drops frames at the recording's pace while nobody takes them).
+        player.set_real_time(False)
+        streams = {}  # stream type -> (sensor, profile): the first of each kind
+        for sensor in device.query_sensors():
+            for prof in sensor.get_stream_profiles():
+                if prof.stream_type() in (rs.stream.depth, rs.stream.color):
+                    streams.setdefault(prof.stream_type(), (sensor, prof))
+    except RuntimeError as exc:
+        raise InputError(f"cannot play RealSense recording {path}: {exc}") from exc
+    missing = [k for k in ("depth", "color") if getattr(rs.stream, k) not in streams]
+    if missing:
+        raise InputError(f"RealSense recording {path} has no {' or '.join(missing)} stream")
+    d_sensor = streams[rs.stream.depth][0]
+    # The SDK keeps the units as a float32 (0.001 reads 0.0010000000475): its 7 digits.
+    depth_units = float(f"{d_sensor.as_depth_sensor().get_depth_scale():.7g}")
+    if not (math.isfinite(depth_units) and depth_units > 0):
+        raise InputError(f"{path}: the recording's depth units ({depth_units}) make no sense")
+    scale = 1.0 / depth_units
+    cam = _intrinsics(streams[rs.stream.color][1])
+    out.mkdir(parents=True, exist_ok=True)
+    write_intrinsics(out, cam, depth_scale=scale)
+    # One sensor may carry both streams (it is opened once, with both).
+    by_sensor: dict[int, tuple] = {}
+    for sensor, prof in streams.values():
+        by_sensor.setdefault(id(sensor), (sensor, []))[1].append(prof)
+    align = rs.align(rs.stream.color)
+    sync = rs.syncer(64)
+    opened, started = [], []
+    names: list[str] = []
+    seen: set[int] = set()
+    written = reused = n_sets = 0
+    try:
+        for sensor, profs in by_sensor.values():
+            sensor.open(profs)
+            opened.append(sensor)
+        # Both streams start before the first frame plays (else one stream may run through the
+        # whole file before the other starts, and the syncer pairs nothing).
+        player.pause()
+        for sensor in opened:
+            sensor.start(sync)
+            started.append(sensor)
+        player.resume()
+        while max_frames is None or len(names) < max_frames:
+            ok, frames = sync.try_wait_for_frames(int(_WAIT_S * 1000))
+            if not ok:
+                if player.current_status() == rs.playback_status.stopped:
+                    break
+                continue
+            color = frames.get_color_frame()
+            if not (color and frames.get_depth_frame()):
+                continue  # a frame the syncer found no partner for
+            n_sets += 1
+            number = int(color.get_frame_number())
+            if (n_sets - 1) % every or number in seen:
+                continue
+            seen.add(number)
+            name = f"frame_{number:06d}"
+            c_path, d_path = out / "color" / f"{name}.png", out / "depth" / f"{name}.png"
+            if c_path.is_file() and d_path.is_file():
+                reused += 1
+            else:
+                aligned = align.process(frames)
+                raw = np.asanyarray(aligned.get_depth_frame().get_data()).astype(np.float64)
+                write_color_png(c_path, _rgb(aligned.get_color_frame(), rs))
+                write_depth_png(d_path, raw / scale, scale)
+                written += 1
+            names.append(name)
+            if progress is not None:
+                progress(len(names), name)
+    except RuntimeError as exc:
+        raise InputError(f"cannot read RealSense recording {path}: {exc}") from exc
+    finally:
+        for sensor in started:
+            sensor.stop()
+        for sensor in opened:
+            sensor.close()
+    if not names:
+        raise InputError(f"RealSense recording {path} holds no colour + depth frame pair")
+    return ExtractedRecording(out, tuple(names), written, reused, cam, scale)
