@@ -140,3 +140,31 @@ def test_truths_without_depth_are_not_asked_for(scene, tmp_path):
     assert np.flatnonzero(changed).tolist() == [k]
     _, kept, _ = read_truth(path, min_depth_fraction=0.0)
     assert np.array_equal(kept[frame["name"]].ignore, before[frame["name"]].ignore)
+
+
+def test_a_yellow_fruit_and_the_red_one_behind_it_are_two(tmp_path):
+    """The demo's first frame: the colour segmenter gives a yellow apple and the red one behind
+    it (and two more) as one instance, and one sphere larger than either lies on both within the
+    inlier distance, so sequential RANSAC alone merged them (the yellow one read 13 mm too large
+    in radius). Their two colours lie on two spheres a fruit apart: two fruits."""
+    write_rgbd_dataset(
+        tmp_path,
+        RGBDDatasetSpec(
+            frames=1, sensor="kinect_v2", seed=0, n_fruits=30, cultivars=("red", "bicolor")
+        ),
+    )
+    fr = read_rgbd_sequence(tmp_path).load(0)
+    ids = cv2.imread(str(tmp_path / "instances" / "frame_00000.png"), cv2.IMREAD_UNCHANGED)
+    _names, truths, _ = read_truth(tmp_path / "truth.json")
+    truth = truths["frame_00000"]
+    res = process_frame(fr.color, fr.depth_m, fr.intrinsics, rng=0)
+    yellow, red = 9, 10
+    assert truth.pairs and any({yellow, red} == set(p) for p in truth.pairs)
+    for tid in (yellow, red):
+        t = ids == tid
+        ious = [np.count_nonzero(f.mask & t) / np.count_nonzero(f.mask | t) for f in res.fruits]
+        best = int(np.argmax(ious))
+        assert ious[best] >= 0.5, (tid, max(ious))
+        k = int(np.flatnonzero(truth.ids == tid)[0])
+        err_mm = abs(res.fruits[best].estimate.diameter - truth.diameters[k]) * 1000
+        assert err_mm < 3.0, (tid, err_mm)  # measured 0.9 and 0.5 mm; merged, 26 mm

@@ -94,6 +94,28 @@ def test_sphere_split_of_few_or_no_points_is_the_group_itself():
     assert sorted(round(float(np.median(cloud[p, 0])), 2) for p in parts) == [-0.04, 0.04]
 
 
+def test_two_colours_are_two_fruits_only_on_two_spheres():
+    """The colour hypothesis of split_by_spheres: a yellow and a red fruit touching give two
+    spheres a fruit apart; the red and yellow halves of one bicoloured fruit lie on one sphere
+    and give none (it must not be cut in two)."""
+    from pomona.separate import _colour_spheres
+
+    cfg = RGBDConfig()
+    params = cfg.sizing.ransac(min_support_fraction=0.5)
+    rng = np.random.default_rng(1)
+    yellow, red = (130.0, 170.0), (164.0, 150.0)  # a*, b* (OpenCV's 8-bit scale)
+    ids, depth = render_spheres([((-0.03, 0.0, 0.9), 0.042), ((0.045, 0.03, 0.95), 0.035)])
+    cloud = CAM.backproject(depth, ids > 0)
+    ab = np.where((ids[ids > 0] == 1)[:, None], yellow, red) + rng.normal(0, 3, (len(cloud), 2))
+    two = _colour_spheres(cloud, ab, params, rng)
+    assert len(two) == 2
+    assert sorted(round(s.radius, 3) for s in two) == [0.035, 0.042]
+    ids, depth = render_spheres([((0.0, 0.0, 0.9), 0.042)])
+    cloud = CAM.backproject(depth, ids > 0)
+    halves = np.where((cloud[:, 0] < 0)[:, None], yellow, red) + rng.normal(0, 3, (len(cloud), 2))
+    assert _colour_spheres(cloud, halves, params, rng) == []
+
+
 def test_a_mask_that_runs_onto_a_fruit_behind_is_trimmed():
     """The colour mask of a fruit takes in part of another fruit 25 cm behind it (a red blob
     joined to it in the image): those pixels' depth is not the fruit's, so they leave its mask

@@ -33,7 +33,7 @@ from pomona._jit import median, percentiles
 from pomona.camera import CameraIntrinsics
 from pomona.cluster import manifold_optics
 from pomona.errors import PomonaError
-from pomona.fit import detect_spheres
+from pomona.fit import detect_spheres, fit_sphere_ransac
 from pomona.fit.sphere import distances
 from pomona.frustum import Frustum
 
@@ -44,6 +44,11 @@ if TYPE_CHECKING:
 # fruits, one mostly hidden, give shares down to about a tenth).
 MIN_SPHERE_SHARE = 0.12
 _ORIGIN = np.zeros(3)
+# Least distance (a*, b* units) between the two colours of a cluster for them to be two fruits'
+# (a red fruit's and a yellow one's differ by about 40), and least share of each colour's points on
+# its sphere (a colour that is not one clean fruit makes the split a guess).
+_MIN_CHROMA_GAP = 15.0
+_MIN_COLOUR_INLIERS = 0.8
 # The percentiles of a frustum's depths that bound its nearest surface (see should_cluster).
 _LO_HI = np.array([5.0, 90.0])
 
@@ -255,6 +260,42 @@ def join_parts(
     return out
 
 
+def _colour_spheres(p: np.ndarray, ab: np.ndarray, params, rng: np.random.Generator) -> list:
+    """Two spheres of a cluster whose points fall into two colours (a yellow fruit and a red one
+    behind it, which one larger sphere can bridge), or ``[]``.
+
+    The points' (a*, b*) split in two by 2-means; each colour's points are fitted with a sphere
+    of their own, and the two are two fruits only if their centres lie as far apart as two
+    fruits side by side: the two colours of one bicoloured fruit lie on one sphere."""
+    axis = ab - ab.mean(axis=0)
+    _u, _s, vt = np.linalg.svd(axis, full_matrices=False)
+    t = axis @ vt[0]
+    centres = np.stack(
+        [ab[t <= np.percentile(t, 25)].mean(0), ab[t >= np.percentile(t, 75)].mean(0)]
+    )
+    for _ in range(10):
+        side = np.linalg.norm(ab - centres[0], axis=1) > np.linalg.norm(ab - centres[1], axis=1)
+        if side.all() or not side.any():
+            return []
+        centres = np.stack([ab[~side].mean(0), ab[side].mean(0)])
+    if float(np.linalg.norm(centres[0] - centres[1])) < _MIN_CHROMA_GAP:
+        return []
+    spheres = []
+    for part in (~side, side):
+        if part.sum() < max(60, MIN_SPHERE_SHARE * len(p)):
+            return []
+        try:
+            spheres.append(fit_sphere_ransac(p[part], params, rng=rng))
+        except PomonaError:
+            return []
+    a, b = spheres
+    if np.linalg.norm(a.center - b.center) <= 0.8 * (a.radius + b.radius):
+        return []
+    if max(a.inliers.mean(), b.inliers.mean()) < _MIN_COLOUR_INLIERS:
+        return []  # neither colour's points make one fruit: the split would be a guess
+    return spheres
+
+
 def split_by_spheres(
     points_cam: np.ndarray,
     group: np.ndarray,
@@ -262,11 +303,14 @@ def split_by_spheres(
     rng: np.random.Generator,
     *,
     depth: int = 2,
+    chroma: np.ndarray | None = None,
 ) -> list[np.ndarray]:
     """Touching fruits that OPTICS left as one cluster (their surfaces meet without a gap): the
     spheres found in it by sequential RANSAC (:func:`pomona.fit.detect_spheres`, Apple3D's fruit
     composition), each point to the sphere it lies on; a part still wider than a fruit is split
-    again (``depth`` more times). Returns index arrays into the frustum (``[group]`` when the
+    again (``depth`` more times). Where RANSAC finds one sphere and ``chroma`` (N, 2) gives the
+    frustum's points' a*, b*, a cluster of two colours that lie on two spheres is two fruits
+    (:func:`_colour_spheres`). Returns index arrays into the frustum (``[group]`` when the
     cluster is one fruit)."""
     if len(group) < 60:
         return [group]
@@ -290,6 +334,10 @@ def split_by_spheres(
         if all(np.linalg.norm(sph.center - k.center) > 0.8 * (sph.radius + k.radius) for k in kept):
             kept.append(sph)
     spheres = kept
+    if len(spheres) < 2 and chroma is not None:
+        half = cfg.sizing.ransac(min_support_fraction=0.5)
+        # Its own stream: a rejected hypothesis leaves the others' draws as they were.
+        spheres = _colour_spheres(p[sub], chroma[group[sub]], half, rng.spawn(1)[0])
     if len(spheres) < 2:
         return [group]
     resid = np.stack([np.abs(distances(p, s.center) - s.radius) for s in spheres])
@@ -300,7 +348,11 @@ def split_by_spheres(
     if not out:
         return [group]
     if depth > 0:
-        out = [h for g in out for h in split_by_spheres(points_cam, g, cfg, rng, depth=depth - 1)]
+        out = [
+            h
+            for g in out
+            for h in split_by_spheres(points_cam, g, cfg, rng, depth=depth - 1, chroma=chroma)
+        ]
     return out
 
 
@@ -310,6 +362,7 @@ def separate_fruits(
     camera: CameraIntrinsics,
     cfg: RGBDConfig,
     rng: np.random.Generator,
+    chroma: np.ndarray | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """The fruits behind one instance: ``(mask, point indices)`` each.
 
@@ -317,6 +370,8 @@ def separate_fruits(
         frustum: the instance's frustum (:func:`pomona.frustum.frustum_points`) in ``camera``.
         mask: (h, w) bool, the instance's mask in the same image (window) as ``frustum``.
         camera: that image's intrinsics.
+        chroma: (h, w, 2) a*, b* of that image (:func:`pomona.grow.ab_channels`), to tell two
+            fruits of different colours apart where one sphere bridges them (None: not).
 
     Returns:
         One ``(mask, indices)`` per fruit: its share of ``mask`` and the indices of its points in
@@ -327,8 +382,11 @@ def separate_fruits(
     else:
         groups = [near_points(frustum.points, cfg)]
     if cfg.sphere_split:
+        ab = None if chroma is None else chroma[frustum.pixels[:, 1], frustum.pixels[:, 0]]
         groups = [
-            part for g in groups for part in split_by_spheres(frustum.points_cam, g, cfg, rng)
+            part
+            for g in groups
+            for part in split_by_spheres(frustum.points_cam, g, cfg, rng, chroma=ab)
         ]
     mask = trim_foreign(mask, frustum, groups)
     if len(groups) == 1:

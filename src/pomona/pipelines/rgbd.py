@@ -149,6 +149,10 @@ def _view(a: np.ndarray, win: tuple[int, int, int, int]) -> np.ndarray:
     return a[win[0] : win[1], win[2] : win[3]]
 
 
+def _view_or_none(a: np.ndarray | None, win: tuple[int, int, int, int]) -> np.ndarray | None:
+    return None if a is None else _view(a, win)
+
+
 def _camera(intrinsics: CameraIntrinsics, win: tuple[int, int, int, int]) -> CameraIntrinsics:
     """The camera of window ``win`` (y0, y1, x0, x1) of the image."""
     return intrinsics.crop(win[2], win[0], win[3] - win[2], win[1] - win[0])
@@ -182,7 +186,7 @@ def _leftover_fruits(
     for win, cam, mask, fr, inst in tried:
         for region, sel in leftovers(fr, mask & ~_view(taken, win), cam, cfg):
             sub = fr.subset(sel)
-            parts = separate_fruits(sub, region, cam, cfg, rng)
+            parts = separate_fruits(sub, region, cam, cfg, rng, _view_or_none(chroma, win))
             extra += [(win, m, inst, sub.points_cam[g]) for m, g in parts]
     if cfg.grow_masks and extra:
         extra = grow_masks(extra, depth, intrinsics, cfg, rng, occupied=taken, chroma=chroma)
@@ -248,6 +252,9 @@ def process_frame(
     # Each instance is processed in a window around it (its box and a margin for the edge
     # probes) with the window's camera: the same 3D points, a fraction of the pixels.
     h, w = depth.shape
+    # The colours tell touching fruits apart (incomplete masks may hold two) and say which
+    # pieces beyond a leaf a mask grows into.
+    chroma = ab_channels(color) if not masks_complete(seg) else None
     # Each candidate: (window, mask in the window, instance, points).
     candidates = []
     # (window, camera, mask, frustum, instance) of each instance with depth, for the leftovers.
@@ -265,7 +272,7 @@ def process_frame(
             n_no_depth += 1
             continue
         t0 = time.perf_counter()
-        parts = separate_fruits(fr, mask, cam, cfg, rng)
+        parts = separate_fruits(fr, mask, cam, cfg, rng, _view_or_none(chroma, win))
         t["cluster"] += time.perf_counter() - t0
         candidates += [(win, m, inst, fr.points_cam[g]) for m, g in parts]
         tried.append((win, cam, mask, fr, inst))
@@ -273,7 +280,6 @@ def process_frame(
     t0 = time.perf_counter()
     # Masks that may stop short of their fruit's pieces beyond a leaf grow into those that look
     # like the fruit.
-    chroma = ab_channels(color) if cfg.grow_masks and not masks_complete(seg) else None
     if cfg.grow_masks:
         candidates = grow_masks(candidates, depth, intrinsics, cfg, rng, chroma=chroma)
     candidates += _leftover_fruits(tried, candidates, depth, intrinsics, cfg, rng, chroma)
