@@ -5,8 +5,9 @@ boxes, no masks, no depth) is cut in two halves in the file's image order: the f
 train, the last 92 are held out (``bench_segment2d_real.py --images 92:`` measures there). Box-only
 annotations are learnt as the ellipse inscribed in each box (``pomona train`` does the same). The
 model: colour only (the photographs have no depth), a ResNet-18 trunk from scratch (nothing is
-downloaded), a 128-channel pyramid and narrower heads (128-channel mask head, 512-wide box head:
-2.7x faster a step on this CPU than torchvision's); random 320-pixel crops, 2 per step.
+downloaded), a 128-channel pyramid and narrower heads (``SMALL_HEADS``: 2.7x faster a step on
+this CPU than torchvision's); random 320-pixel crops, 2 per step, 2000 steps (about an hour on
+the 2-core CPU machine, one thread).
 
 Run: .venv/bin/python benchmarks/train_real.py --out real_model [--iterations 2000] [--resume]
 """
@@ -18,17 +19,12 @@ import json
 import time
 from pathlib import Path
 
-from pomona.segment2d.maskrcnn import MaskRCNNConfig
+from pomona.segment2d.maskrcnn import SMALL_HEADS, MaskRCNNConfig
 from pomona.segment2d.train import TrainConfig, load_samples, train_maskrcnn
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "applebbch81-val"
-MODEL = MaskRCNNConfig(
-    backbone="resnet18",
-    use_depth=False,
-    fpn_channels=128,
-    mask_head_channels=128,
-    box_head_features=512,
-)
+# The same as `pomona train --backbone resnet18 --no-depth --small-heads`.
+MODEL = MaskRCNNConfig(backbone="resnet18", use_depth=False, **SMALL_HEADS)
 TRAIN_IMAGES = 92
 
 

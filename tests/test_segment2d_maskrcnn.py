@@ -242,10 +242,17 @@ def test_cli_train_then_rgbd_with_the_model(trained, tmp_path, capsys):
     root, path, _frames = trained
     out = tmp_path / "m"
     argv = ["train", root / "seq", "--out", out, "--iterations", "2", "--batch", "1",
-            "--crop", "64", "--backbone", "resnet18", "--quiet", "--threads", "1"]  # fmt: skip
+            "--crop", "64", "--backbone", "resnet18", "--quiet", "--threads", "1",
+            "--small-heads"]  # fmt: skip
     assert main([str(a) for a in argv]) == 0
     assert "model in" in capsys.readouterr().out
-    assert load_checkpoint(out / "model.pt")[2]["iteration"] == 2
+    _model, config, ckpt = load_checkpoint(out / "model.pt")
+    assert ckpt["iteration"] == 2
+    assert (config.fpn_channels, config.mask_head_channels, config.box_head_features) == (
+        128,
+        128,
+        512,
+    )
     run = tmp_path / "run"
     argv = ["rgbd", root / "seq", "--out", run, "--quiet", "--segmenter", "maskrcnn",
             "--weights", path]  # fmt: skip

@@ -33,6 +33,11 @@ def register(subparsers) -> None:
     )
     p.add_argument("--no-depth", action="store_true", help="colour only (a plain Mask R-CNN)")
     p.add_argument(
+        "--small-heads",
+        action="store_true",
+        help="a 128-channel pyramid and narrower heads: 2.7x faster a step on a CPU",
+    )
+    p.add_argument(
         "--pretrained",
         action="store_true",
         help="start the trunks from torchvision's ImageNet weights (downloads them once)",
@@ -57,11 +62,15 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(
             f"pomona train needs torch and torchvision ({exc}): pip install 'pomona[train]'"
         ) from exc
-    from pomona.segment2d.maskrcnn import MaskRCNNConfig
+    from pomona.segment2d.maskrcnn import SMALL_HEADS, MaskRCNNConfig
     from pomona.segment2d.train import TrainConfig, load_samples, train_maskrcnn
 
     samples = load_samples(args.data, depth_scale=args.depth_scale, category=args.category)
-    model_cfg = MaskRCNNConfig(backbone=args.backbone, use_depth=not args.no_depth)
+    model_cfg = MaskRCNNConfig(
+        backbone=args.backbone,
+        use_depth=not args.no_depth,
+        **(SMALL_HEADS if args.small_heads else {}),
+    )
     cfg = TrainConfig(
         iterations=args.iterations,
         batch=args.batch,
