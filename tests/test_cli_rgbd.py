@@ -272,3 +272,13 @@ def test_fruit_without_depth_is_reported(tmp_path, capsys):
     assert "1 fruit-coloured region(s) had no depth" in stdout
     frame = json.loads(next((out / "frames").glob("*.json")).read_text())
     assert frame["instances"] == 2 and frame["instances_without_depth"] == 1
+
+
+def test_a_recording_without_the_realsense_sdk_says_what_to_install(tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # import fails as if not installed
+    rec = tmp_path / "walk.db3"
+    rec.write_bytes(b"SQLite format 3\0")
+    rc, _, err = _run(capsys, ["rgbd", rec, "--out", tmp_path / "run", "--quiet"])
+    assert rc == 2 and "pomona[realsense]" in err and "libusb" in err
