@@ -44,9 +44,9 @@ if TYPE_CHECKING:
 # fruits, one mostly hidden, give shares down to about a tenth).
 MIN_SPHERE_SHARE = 0.12
 _ORIGIN = np.zeros(3)
-# Least distance (a*, b* units) between the two colours of a cluster for them to be two fruits'
-# (a red fruit's and a yellow one's differ by about 40), and least share of each colour's points on
-# its sphere (a colour that is not one clean fruit makes the split a guess).
+# Least distance (a*, b* units) between the two colours of a cluster for them to be two fruits
+# (a red fruit's and a yellow one's differ by about 40), and least share of one colour's points on
+# its sphere (one colour at least must be one clean fruit; the other may be two, split again).
 _MIN_CHROMA_GAP = 15.0
 _MIN_COLOUR_INLIERS = 0.8
 # The percentiles of a frustum's depths that bound its nearest surface (see should_cluster).
@@ -260,6 +260,12 @@ def join_parts(
     return out
 
 
+def _apart(a, b) -> bool:
+    """Whether two fitted spheres are two fruits: fruits side by side are about a diameter
+    apart; spheres closer than that are two readings of one fruit."""
+    return bool(np.linalg.norm(a.center - b.center) > 0.8 * (a.radius + b.radius))
+
+
 def _colour_spheres(p: np.ndarray, ab: np.ndarray, params, rng: np.random.Generator) -> list:
     """Two spheres of a cluster whose points fall into two colours (a yellow fruit and a red one
     behind it, which one larger sphere can bridge), or ``[]``.
@@ -289,7 +295,7 @@ def _colour_spheres(p: np.ndarray, ab: np.ndarray, params, rng: np.random.Genera
         except PomonaError:
             return []
     a, b = spheres
-    if np.linalg.norm(a.center - b.center) <= 0.8 * (a.radius + b.radius):
+    if not _apart(a, b):
         return []
     if max(a.inliers.mean(), b.inliers.mean()) < _MIN_COLOUR_INLIERS:
         return []  # neither colour's points make one fruit: the split would be a guess
@@ -327,11 +333,9 @@ def split_by_spheres(
         spheres = detect_spheres(p[sub], params, max_spheres=4, rng=rng)
     except PomonaError:
         return [group]
-    # Two fruits side by side are about a diameter apart; spheres closer than that are two
-    # readings of one fruit.
     kept: list = []
     for sph in spheres:
-        if all(np.linalg.norm(sph.center - k.center) > 0.8 * (sph.radius + k.radius) for k in kept):
+        if all(_apart(sph, k) for k in kept):
             kept.append(sph)
     spheres = kept
     if len(spheres) < 2 and chroma is not None:
