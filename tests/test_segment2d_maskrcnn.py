@@ -261,6 +261,15 @@ def test_cli_train_then_rgbd_with_the_model(trained, tmp_path, capsys):
     assert doc["options"]["segmenter"] == "maskrcnn" and doc["failed_frames"] == []
     rc = main(["rgbd", str(root / "seq"), "--out", str(run), "--segmenter", "maskrcnn"])
     assert rc == 2 and "--weights" in capsys.readouterr().err
+    # A detection score above any the model gives: no instances, so no fruits.
+    strict = tmp_path / "strict"
+    argv = ["rgbd", root / "seq", "--out", strict, "--quiet", "--segmenter", "maskrcnn",
+            "--weights", path, "--min-score", "1.0"]  # fmt: skip
+    assert main([str(a) for a in argv]) == 0
+    doc = json.loads((strict / "fruits.json").read_text())
+    assert doc["fruits"] == [] and doc["options"]["segmenter_options"]["score_threshold"] == 1.0
+    rc = main(["rgbd", str(root / "seq"), "--out", str(strict), "--min-score", "0.7"])
+    assert rc == 2 and "--min-score" in capsys.readouterr().err
 
 
 def test_onnx_export_runs_without_torch_and_finds_the_same(trained, tmp_path, capsys):

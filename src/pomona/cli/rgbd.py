@@ -52,6 +52,13 @@ def register(subparsers) -> None:
         "export' (.onnx, runs on onnxruntime)",
     )
     p.add_argument(
+        "--min-score",
+        type=float,
+        default=None,
+        help="least detection score of the Mask R-CNN's instances (default 0.5); a model trained "
+        "on few images may do better higher (benchmarks/RESULTS.md)",
+    )
+    p.add_argument(
         "--fruit-color",
         choices=["auto", "red", "yellow"],
         default=None,
@@ -114,8 +121,10 @@ def build_config(args: argparse.Namespace):
                 "or MODEL.onnx (from 'pomona export')"
             )
         seg_opts["weights"] = str(args.weights)
-    elif args.weights:
-        raise InputError("--weights is for --segmenter maskrcnn or color+maskrcnn")
+        if args.min_score is not None:
+            seg_opts["score_threshold"] = args.min_score
+    elif args.weights or args.min_score is not None:
+        raise InputError("--weights and --min-score are for --segmenter maskrcnn or color+maskrcnn")
     if args.fruit_color:
         if args.segmenter == "maskrcnn":
             raise InputError("--fruit-color is an option of the color segmenter")
