@@ -117,8 +117,16 @@ def test_extraction_keeps_colour_depth_and_camera_and_resumes(tmp_path):
         np.testing.assert_allclose(fr.depth_m[ok] * 1000, frames[k][1][ok], atol=1e-6)
     again = extract_recording(tmp_path / "a.db3", tmp_path / "seq")
     assert (again.written, again.reused) == (0, n)
-    half = extract_recording(tmp_path / "a.db3", tmp_path / "half", every=2, max_frames=2)
+    seen = []
+    half = extract_recording(
+        tmp_path / "a.db3",
+        tmp_path / "half",
+        every=2,
+        max_frames=2,
+        progress=lambda done, total, name: seen.append((done, total, name)),
+    )
     assert half.names == rec.names[0:3:2]
+    assert seen == [(1, 2, half.names[0]), (2, 2, half.names[1])]
     other_units = tmp_path / "u.db3"
     record(other_units, frames[:1], CAM, units=0.00025)  # an L515's quarter millimetres
     rec = extract_recording(other_units, tmp_path / "u")

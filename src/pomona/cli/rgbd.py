@@ -198,14 +198,20 @@ def _extract(args: argparse.Namespace) -> list:
     if not args.quiet:
         from tqdm import tqdm
 
-        bar = tqdm(total=args.max_frames, unit="frame", desc="extract", file=sys.stderr)
+        bar = tqdm(unit="frame", desc="extract", file=sys.stderr)
+
+    def progress(done: int, total: int, _name: str) -> None:
+        if bar is not None:
+            bar.total = total
+            bar.update(done - bar.n)
+
     try:
         rec = extract_recording(
             args.seq,
             Path(args.out) / "recording",
             every=args.every,
             max_frames=args.max_frames,
-            progress=None if bar is None else (lambda _n, _name: bar.update(1)),
+            progress=progress,
         )
     finally:
         if bar is not None:

@@ -32,8 +32,11 @@ log = logging.getLogger(__name__)
 __all__ = ["RECORDING_SUFFIXES", "ExtractedRecording", "extract_recording", "is_recording"]
 
 RECORDING_SUFFIXES = (".bag", ".db3")
-# Seconds to wait for the next frame set before asking the player whether it has finished.
-_WAIT_S = 2.0
+# Seconds between looks for the next frame set; how long the syncer must stay empty after the
+# player has finished; how long without a frame while playing is a stall.
+_POLL_S = 0.1
+_DRAIN_S = 0.5
+_STALL_S = 30.0
 
 
 def is_recording(path: str | Path) -> bool:
@@ -109,7 +112,7 @@ def extract_recording(
     *,
     every: int = 1,
     max_frames: int | None = None,
-    progress: Callable[[int, str], None] | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
 ) -> ExtractedRecording:
     """Write a RealSense recording's frames as a pomona RGB-D sequence folder (module docstring).
 
@@ -119,7 +122,8 @@ def extract_recording(
         every: keep every ``every``-th frame set (1: all; a 30 fps recording of a slow walk
             past a tree repeats itself).
         max_frames: stop after this many kept frames (None: to the end).
-        progress: called with (frames kept so far, name) after each kept frame.
+        progress: called with (frames kept so far, about how many will be kept, name) after
+            each kept frame (the estimate from the recording's length and frame rate).
 
     Raises:
         InputError: a missing or unreadable file, no colour or no depth stream in it, no frames,
@@ -155,7 +159,11 @@ def extract_recording(
     if not (math.isfinite(depth_units) and depth_units > 0):
         raise InputError(f"{path}: the recording's depth units ({depth_units}) make no sense")
     scale = 1.0 / depth_units
-    cam = _intrinsics(streams[rs.stream.color][1])
+    c_prof = streams[rs.stream.color][1]
+    cam = _intrinsics(c_prof)
+    expected = math.ceil(player.get_duration().total_seconds() * max(c_prof.fps(), 1) / every)
+    if max_frames is not None:
+        expected = min(expected, max_frames)
     out.mkdir(parents=True, exist_ok=True)
     write_intrinsics(out, cam, depth_scale=scale)
     # One sensor may carry both streams (it is opened once, with both).
@@ -179,12 +187,17 @@ def extract_recording(
             sensor.start(sync)
             started.append(sensor)
         player.resume()
+        idle = 0.0
         while max_frames is None or len(names) < max_frames:
-            ok, frames = sync.try_wait_for_frames(int(_WAIT_S * 1000))
+            ok, frames = sync.try_wait_for_frames(int(_POLL_S * 1000))
             if not ok:
-                if player.current_status() == rs.playback_status.stopped:
-                    break
+                idle += _POLL_S
+                if player.current_status() == rs.playback_status.stopped and idle >= _DRAIN_S:
+                    break  # played to the end, and the syncer holds nothing more
+                if idle >= _STALL_S:
+                    raise InputError(f"RealSense recording {path}: playback stalled")
                 continue
+            idle = 0.0
             color = frames.get_color_frame()
             if not (color and frames.get_depth_frame()):
                 continue  # a frame the syncer found no partner for
@@ -205,7 +218,7 @@ def extract_recording(
                 written += 1
             names.append(name)
             if progress is not None:
-                progress(len(names), name)
+                progress(len(names), max(expected, len(names)), name)
     except RuntimeError as exc:
         raise InputError(f"cannot read RealSense recording {path}: {exc}") from exc
     finally:
