@@ -80,6 +80,22 @@ def draw_overlay(rgb: np.ndarray, instances, truth: np.ndarray) -> np.ndarray:
     return img
 
 
+def run(seg, paths, truths, overlays: Path | None = None):
+    """(boxes, scores, seconds) per image of segmenter ``seg``; overlays written when asked."""
+    pred_boxes, pred_scores, times = [], [], []
+    for path, truth in zip(paths, truths, strict=True):
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        t0 = time.perf_counter()
+        inst = seg.segment(rgb)
+        times.append(time.perf_counter() - t0)
+        pred_boxes.append(np.array([i.box_xyxy for i in inst]).reshape(-1, 4))
+        pred_scores.append(np.array([i.score for i in inst]))
+        if overlays is not None:
+            cv2.imwrite(str(overlays / (path.stem + ".jpg")), draw_overlay(rgb, inst, truth))
+    return pred_boxes, pred_scores, times
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="applebbch81-val folder")
@@ -140,17 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.overlays is not None:
         args.overlays.mkdir(parents=True, exist_ok=True)
 
-    pred_boxes, pred_scores, times = [], [], []
-    for path, truth in zip(paths, truths, strict=True):
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        t0 = time.perf_counter()
-        inst = seg.segment(rgb)
-        times.append(time.perf_counter() - t0)
-        pred_boxes.append(np.array([i.box_xyxy for i in inst]).reshape(-1, 4))
-        pred_scores.append(np.array([i.score for i in inst]))
-        if args.overlays is not None:
-            cv2.imwrite(str(args.overlays / (path.stem + ".jpg")), draw_overlay(rgb, inst, truth))
+    pred_boxes, pred_scores, times = run(seg, paths, truths, args.overlays)
 
     print(
         f"AppleBBCH81 val [{args.images}]: {len(paths)} images, "
@@ -186,6 +192,19 @@ def main(argv: list[str] | None = None) -> int:
         f"time per image (640x640): mean {t.mean() * 1000:.0f} ms, median "
         f"{np.median(t) * 1000:.0f} ms, max {t.max() * 1000:.0f} ms"
     )
+    if args.segmenter != "color":
+        # The baseline on the same images, in the same process.
+        base = ColorSegmenter(rng=args.seed, **color_options)
+        b_boxes, b_scores, _ = run(base, paths, truths)
+        b = detection_metrics(
+            b_boxes, b_scores, truths, iou_threshold=0.5, score_threshold=base.config.min_score
+        )
+        m = results["all"]
+        print(
+            f"vs the colour segmenter on the same images: F1 {m.f1:.3f} / {b.f1:.3f} "
+            f"({m.f1 / max(b.f1, 1e-9):.2f}x), AP {m.ap:.3f} / {b.ap:.3f} "
+            f"({m.ap / max(b.ap, 1e-9):.2f}x), recall {m.recall:.3f} / {b.recall:.3f}"
+        )
     out = args.out
     if out is None:
         out = Path(tempfile.mkdtemp(prefix="pomona-bench-")) / "pr_segment2d_real.png"
