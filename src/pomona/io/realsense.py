@@ -40,8 +40,9 @@ _STALL_S = 30.0
 
 
 def is_recording(path: str | Path) -> bool:
-    """Whether ``path`` names a RealSense recording file (by its suffix)."""
-    return Path(path).suffix.lower() in RECORDING_SUFFIXES
+    """Whether ``path`` names a RealSense recording file (by its suffix; a folder is not one)."""
+    p = Path(path)
+    return p.suffix.lower() in RECORDING_SUFFIXES and not p.is_dir()
 
 
 @dataclass(frozen=True)
