@@ -1,8 +1,8 @@
 """Intel RealSense recordings in: a ``.bag`` / ``.db3`` file to a pomona RGB-D sequence folder.
 
 The RealSense Viewer (and ``rs.recorder``) records the colour and depth streams of a camera to one
-file: ROS 1 ``.bag`` (SDK before 2.56) or ROS 2 ``.db3`` (since). :func:`extract_recording` plays it
-back through the SDK (``pyrealsense2``, the ``realsense`` extra; on Linux it also needs the
+file: ROS 1 ``.bag`` (older SDKs) or ROS 2 ``.db3`` (what SDK 2.59, tested here, records).
+:func:`extract_recording` plays it back through the SDK (``pyrealsense2``, the ``realsense`` extra; on Linux it also needs the
 ``libusb-1.0-0`` system library), aligns each depth frame to its colour frame with the SDK's own
 ``rs.align`` (the depth camera's intrinsics and the depth-to-colour extrinsics in the file), and
 writes the pomona layout (:mod:`pomona.io.rgbd`): ``OUT/color/NAME.png``, ``OUT/depth/NAME.png``
