@@ -74,10 +74,7 @@ class RGBDConfig:
             share of the largest fruit cluster's points.
         leftover_fraction: a region of an instance that none of its fruits took is tried as a
             fruit of its own when its area at its depth is at least this share of the smallest
-            prior fruit's disc (0: never; see :func:`pomona.separate.leftovers`). 0.7: a fruit
-            mostly hidden behind the one in front shows less than a whole small fruit's disc
-            (1.0 until session 8: 3 more touching pairs split on the benchmark and 3 on the
-            held-out set, sizing unchanged within 0.01 mm).
+            prior fruit's disc (0: never; see :func:`pomona.separate.leftovers`).
         sizing: the sizing stage's options.
         duplicate_fraction: two fruits closer than this fraction of the sum of their radii are
             one fruit seen through two instances.
@@ -102,7 +99,7 @@ class RGBDConfig:
     optics_n_neighbors: int = 8
     optics_eps: float = 0.012
     split_min_fraction: float = 0.25
-    leftover_fraction: float = 0.7
+    leftover_fraction: float = 1.0
     sizing: SizingConfig = field(default_factory=SizingConfig)
     duplicate_fraction: float = 0.5
 
