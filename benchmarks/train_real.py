@@ -53,6 +53,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--resume", action="store_true", help="go on from OUT/model.pt")
     args = ap.parse_args()
+    if not (args.data / "instances_val.json").is_file():
+        raise SystemExit(f"no data at {args.data} (instances_val.json missing); give --data")
     out = Path(args.out)
     t0 = time.perf_counter()
     samples = load_samples([write_half(args.data, out, TRAIN_IMAGES)])
