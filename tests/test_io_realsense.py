@@ -4,17 +4,17 @@ The recordings are made here by the SDK itself: a ``pyrealsense2.software_device
 and a colour sensor, recorded by ``rs.recorder`` (the Viewer's recorder), so the files are what the
 SDK writes and reads. The SDK's frame syncer may leave the first frame set unpaired on playback
 (it locks onto the streams with it), so each recording starts with a copy of its first frame as
-frame 0 and the frames under test are 1..n. Needs pyrealsense2 (the ``realsense`` extra; on Linux the libusb-1.0-0
-system library); skipped without it.
+frame 0 and the frames under test are 1..n. Needs pyrealsense2 (the ``realsense`` extra; on Linux
+the libusb-1.0-0 system library); skipped without it.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
@@ -201,16 +201,15 @@ def test_rgbd_on_a_recording_measures_the_fruits(tmp_path, capsys):
     assert "frame_000001" in {p.stem for p in (out / "recording" / "color").iterdir()}
     assert "frame_000002" in {p.stem for p in (out / "recording" / "color").iterdir()}
     assert "extracted" in err
+    # The truth under the recording's frame names (frame k of the tree is recorded as k + 1).
     truth = json.loads((seq / "truth.json").read_text())
-    for k, f in enumerate(truth["frames"], start=1):
+    (tmp_path / "recorded" / "instances").mkdir(parents=True)
+    for k, (f, src) in enumerate(zip(truth["frames"], frames_in, strict=True), start=1):
         f["name"] = f"frame_{k:06d}"
-    for key in ("color", "depth", "instances"):
-        (tmp_path / "recorded" / key).mkdir(parents=True, exist_ok=True)
-    for f, src in zip(truth["frames"], frames_in, strict=True):
-        for key in ("instances",):
-            img = cv2.imread(str(seq / key / f"{src.name}.png"), cv2.IMREAD_UNCHANGED)
-            cv2.imwrite(str(tmp_path / "recorded" / key / f"{f['name']}.png"), img)
-            f[key] = f"{key}/{f['name']}.png"
+        f["instances"] = f"instances/{f['name']}.png"
+        shutil.copyfile(
+            seq / "instances" / f"{src.name}.png", tmp_path / "recorded" / f["instances"]
+        )
     (tmp_path / "recorded" / "truth.json").write_text(json.dumps(truth))
     assert main(["evaluate", str(out), "--truth", str(tmp_path / "recorded" / "truth.json")]) == 0
     ev = json.loads((out / "evaluation.json").read_text())["overall"]

@@ -254,7 +254,8 @@ def process_frame(
     h, w = depth.shape
     # The colours tell touching fruits apart (incomplete masks may hold two) and say which
     # pieces beyond a leaf a mask grows into.
-    chroma = ab_channels(color) if not masks_complete(seg) else None
+    wanted = cfg.grow_masks or cfg.sphere_split
+    chroma = ab_channels(color) if wanted and not masks_complete(seg) else None
     # Each candidate: (window, mask in the window, instance, points).
     candidates = []
     # (window, camera, mask, frustum, instance) of each instance with depth, for the leftovers.
