@@ -170,3 +170,25 @@ def test_errors():
         manifold_optics(p, min_cluster_size=1.5)
     with pytest.raises(InputError, match="n_neighbors"):
         neighbor_graph(p, n_neighbors=0)
+
+
+@pytest.mark.parametrize("eps", [0.006, 0.008, 0.01, 0.02])
+def test_threshold_extraction_is_sklearns_rule(eps):
+    # The compiled threshold rule gives scikit-learn's cluster_optics_dbscan labels exactly (up
+    # to numbering by size), on an ordering with several clusters, noise and unreachable points.
+    from sklearn.cluster import cluster_optics_dbscan
+
+    from pomona.cluster.optics import _dbscan_labels, _relabel_by_size
+
+    p = _blobs(8)
+    r = manifold_optics(p, min_samples=10, max_eps=0.03, eps=0.01)
+    ours = _dbscan_labels(r.ordering, r.reachability, r.core_distances, eps)
+    theirs = cluster_optics_dbscan(
+        reachability=r.reachability, core_distances=r.core_distances, ordering=r.ordering, eps=eps
+    )
+    np.testing.assert_array_equal(ours, theirs)
+    assert len(set(theirs) - {-1}) >= 2
+    relabelled = _relabel_by_size(ours, 1)
+    assert adjusted_rand_score(relabelled, theirs) == 1.0
+    sizes = np.bincount(relabelled[relabelled >= 0])
+    assert np.all(np.diff(sizes) <= 0)

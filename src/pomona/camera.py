@@ -168,6 +168,11 @@ class CameraIntrinsics:
         """(N, 3) camera-frame points (metres) of pixels (u, v) (N,) each at depth ``z`` (N,)."""
         return np.stack([(u - self.cx) / self.fx * z, (v - self.cy) / self.fy * z, z], axis=1)
 
+    def project_point(self, point: np.ndarray) -> tuple[float, float]:
+        """Pixel coordinates (u, v) of one camera-frame point (3,) (z must be > 0)."""
+        x, y, z = (float(v) for v in point)
+        return self.fx * x / z + self.cx, self.fy * y / z + self.cy
+
     def project(self, points: np.ndarray) -> np.ndarray:
         """(N, 2) pixel coordinates (u, v) of (N, 3) camera-frame points (z must be > 0)."""
         p = np.asarray(points, dtype=float).reshape(-1, 3)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pomona._jit import njit
 from pomona.camera import CameraIntrinsics
 from pomona.errors import InputError
 
@@ -45,20 +46,22 @@ def rotation_to_z(direction: np.ndarray) -> np.ndarray:
     nrm = np.linalg.norm(d)
     if not (np.isfinite(nrm) and nrm > 0):
         raise InputError(f"rotation_to_z: direction must be a non-zero finite 3-vector, got {d}")
-    d = d / nrm
-    x, y, c = (float(e) for e in d)  # c = d . z
+    return _rotation_to_z(d / nrm)
+
+
+@njit
+def _rotation_to_z(d):
+    """:func:`rotation_to_z` of a unit vector ``d`` (3,) (compiled, unchecked)."""
+    x, y, c = d[0], d[1], d[2]  # c = d . z
     if c < -1.0 + 1e-12:
-        return np.diag([1.0, -1.0, -1.0])  # half-turn about x
-    # Rodrigues' formula I + [v]x + [v]x^2 / (1 + c) with v = d x z = (y, -x, 0), written out
-    # (a few microseconds instead of tens for the NumPy matrix products).
+        return np.diag(np.array([1.0, -1.0, -1.0]))  # half-turn about x
+    # Rodrigues' formula I + [v]x + [v]x^2 / (1 + c) with v = d x z = (y, -x, 0), written out.
     k = 1.0 / (1.0 + c)
-    return np.array(
-        [
-            [1.0 - x * x * k, -x * y * k, -x],
-            [-x * y * k, 1.0 - y * y * k, -y],
-            [x, y, 1.0 - (x * x + y * y) * k],
-        ]
-    )
+    out = np.empty((3, 3))
+    out[0, 0], out[0, 1], out[0, 2] = 1.0 - x * x * k, -x * y * k, -x
+    out[1, 0], out[1, 1], out[1, 2] = -x * y * k, 1.0 - y * y * k, -y
+    out[2, 0], out[2, 1], out[2, 2] = x, y, 1.0 - (x * x + y * y) * k
+    return out
 
 
 @dataclass(frozen=True)

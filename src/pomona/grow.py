@@ -10,8 +10,8 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
-from scipy import ndimage
 
 from pomona._jit import median, njit
 from pomona.camera import CameraIntrinsics
@@ -128,7 +128,7 @@ def _grow_one(win, m, c, r, tol, depth, intrinsics: CameraIntrinsics, claimed, c
     ``r``, metres): ``(new window, new mask, the added pixels' points (K, 3))``, or None when
     nothing is added (see :func:`grow_masks`)."""
     h, w = depth.shape
-    uc, vc = intrinsics.project(c[None])[0]
+    uc, vc = intrinsics.project_point(c)
     rad = 1.1 * intrinsics.fx * r / math.sqrt(c @ c - r * r) + 1.0
     nwin = (
         max(0, min(win[0], int(vc - rad) - 1)),
@@ -146,9 +146,10 @@ def _grow_one(win, m, c, r, tol, depth, intrinsics: CameraIntrinsics, claimed, c
     )
     if not add.any():
         return None
-    lab, n = ndimage.label(add | full)
-    keep = np.zeros(n + 1, bool)
-    keep[np.unique(lab[full])] = True
+    # The pieces (4-connected, as scipy.ndimage.label) of the mask and what may join it.
+    n, lab = cv2.connectedComponents((add | full).view(np.uint8), connectivity=4)
+    keep = np.zeros(n, bool)
+    keep[lab[full]] = True
     if chroma is not None:
         rest = inside & free & ~add
         keep |= _looks_like(lab, n, chroma[nwin[0] : nwin[1], nwin[2] : nwin[3]], full, rest)
@@ -187,31 +188,45 @@ def _on_sphere(z, free, v0, u0, uc, vc, rad, fx, fy, cx, cy, c, r, tol):
     return inside, add
 
 
-def _looks_like(lab, n, ab, full, rest) -> np.ndarray:
-    """(n + 1,) bool: which of the ``n`` labelled pieces (``lab`` (h, w) int, 0 = none) have a
+@njit
+def _looks_like(lab, n, ab, full, rest):
+    """(n,) bool: which of the labelled pieces (``lab`` (h, w) int in [0, n), 0 = none) have a
     mean colour (``ab`` (h, w, 2) a*, b*) nearer the mean of ``full`` than that of ``rest`` ((h,
     w) bool masks); all False when ``rest`` has under 10 pixels."""
-    out = np.zeros(n + 1, bool)
-    if int(rest.sum()) < 10:
+    out = np.zeros(n, np.bool_)
+    sums = np.zeros((n, 3))
+    fruit = np.zeros(3)
+    other = np.zeros(3)
+    h, w = lab.shape
+    for i in range(h):
+        for j in range(w):
+            a, b = float(ab[i, j, 0]), float(ab[i, j, 1])
+            k = lab[i, j]
+            sums[k, 0] += a
+            sums[k, 1] += b
+            sums[k, 2] += 1.0
+            if full[i, j]:
+                fruit[0] += a
+                fruit[1] += b
+                fruit[2] += 1.0
+            if rest[i, j]:
+                other[0] += a
+                other[1] += b
+                other[2] += 1.0
+    if other[2] < 10 or fruit[2] < 1:
         return out
-    flat = lab.ravel()
-    count = np.maximum(np.bincount(flat, minlength=n + 1), 1)
-    mean = (
-        np.stack(
-            [np.bincount(flat, weights=ab[..., k].ravel(), minlength=n + 1) for k in (0, 1)], axis=1
-        )
-        / count[:, None]
-    )
-    to_fruit = np.linalg.norm(mean - ab[full].mean(axis=0), axis=1)
-    to_rest = np.linalg.norm(mean - ab[rest].mean(axis=0), axis=1)
-    return to_fruit < to_rest
+    fa, fb = fruit[0] / fruit[2], fruit[1] / fruit[2]
+    ra, rb = other[0] / other[2], other[1] / other[2]
+    for k in range(n):
+        cnt = max(sums[k, 2], 1.0)
+        ma, mb = sums[k, 0] / cnt, sums[k, 1] / cnt
+        out[k] = (ma - fa) ** 2 + (mb - fb) ** 2 < (ma - ra) ** 2 + (mb - rb) ** 2
+    return out
 
 
 def ab_channels(color: np.ndarray) -> np.ndarray:
     """(H, W, 2) float32 a*, b* (CIE L*a*b*, OpenCV's 8-bit scale) of an (H, W, 3) uint8 RGB
     image."""
-    import cv2
-
     lab = cv2.cvtColor(np.ascontiguousarray(color, dtype=np.uint8), cv2.COLOR_RGB2Lab)
     return lab[..., 1:].astype(np.float32)
 

@@ -22,7 +22,7 @@ import numpy as np
 from pomona._jit import median, njit, solve_small
 from pomona.camera import CameraIntrinsics
 from pomona.errors import FitError, InputError
-from pomona.frustum import rotation_to_z
+from pomona.frustum import _rotation_to_z
 
 # A level camera (OpenCV frame: y down) sees hanging fruit with the stem up.
 UP_CAM = np.array([0.0, -1.0, 0.0])
@@ -140,19 +140,6 @@ def _circle_fit(x, y):
             r_std = math.sqrt(max(cov[2, 2], 0.0))
             c_std = math.sqrt(max(cov[0, 0], cov[1, 1], 0.0))
     return cx, cy, r, r_std, c_std
-
-
-def _circle_lsq(xy: np.ndarray) -> tuple[np.ndarray, float, float, float]:
-    """Algebraic (Kasa) circle fit refined by Gauss-Newton steps on orthogonal distances:
-    centre (2,), radius, and the standard errors of the radius and (the larger of) the centre's
-    coordinates, from the fit's covariance (so that a short arc is as uncertain as it is).
-
-    Args:
-        xy: (M, 2) points (centre-view tangent units, say).
-    """
-    x, y = np.array(xy, dtype=float, order="F").T  # contiguous coordinate rows
-    cx, cy, r, r_std, c_std = _circle_fit(x, y)
-    return np.array([cx, cy]), float(r), float(r_std), float(c_std)
 
 
 @njit
@@ -671,31 +658,9 @@ def fit_silhouette(
         ]
     )
     axis /= np.linalg.norm(axis)
-    use = np.ones(len(rays), dtype=bool)
-    for it in range(6):
-        rot = rotation_to_z(axis)
-        q = rays @ rot.T
-        xy = q[:, :2] / q[:, 2:3]
-        c, r, r_std, c_std = _circle_lsq(xy[use])
-        new = rot.T @ np.array([c[0], c[1], 1.0])
-        axis = new / np.linalg.norm(new)
-        if it == 1:
-            # Start from the circle most of the outline agrees with, not the average of limb
-            # and leaf edges.
-            limb = _limb_points(xy, f_px, 3.0 * r)
-            if limb.sum() >= min_free_px and not limb.all():
-                use = limb
-                continue
-        if it >= 2:
-            # Edges taken for free that are not (a leaf lying on the fruit behind its front, mask
-            # slop) lie inside the limb, never outside it: drop the points well inside the
-            # circle and refit.
-            res_px = (_dist2(xy, c) - r) * f_px
-            sig = 1.4826 * float(median(np.abs(res_px[use])))
-            keep = res_px > -max(inner_trim_px, 2.5 * sig)
-            if keep.sum() < min_free_px or np.array_equal(keep, use):
-                break
-            use = keep
+    axis, rot, xy, use, c, r, r_std, c_std = _cone_iterations(
+        rays, axis, f_px, min_free_px, inner_trim_px
+    )
     xy_free = xy
     xy = xy[use]
     n_free = int(use.sum())
@@ -745,6 +710,55 @@ def fit_silhouette(
         mask_area_px=int(mask.sum()),
         full_area_px=float(full_area),
     )
+
+
+@njit
+def _cone_iterations(rays, axis, f_px, min_free_px, inner_trim_px):
+    """The circle fits of :func:`fit_silhouette`: the cone through the free edges' unit rays
+    (M, 3), refitted about its own axis up to six times (from the mask's mean ray ``axis``).
+    From the second round on the fit keeps the points of the circle most of the outline agrees
+    with (:func:`_limb_points`), and from the third it drops the points well inside the circle
+    (edges taken for free that are not: a leaf on the fruit's front, mask slop) until they no
+    longer change. Returns ``(axis (3,), the last centre view's rotation (3, 3), the rays in it
+    (M, 2) tangent units, the points used (M,) bool, centre (2,), radius, radius std, centre
+    std)``."""
+    m = rays.shape[0]
+    use = np.ones(m, np.bool_)
+    xy = np.empty((m, 2))
+    rot = np.eye(3)
+    c = np.zeros(2)
+    r = r_std = c_std = 0.0
+    for it in range(6):
+        rot = _rotation_to_z(axis)
+        for i in range(m):  # the rays in the centre view: rot @ ray, divided by its z
+            q = np.empty(3)
+            for j in range(3):
+                q[j] = rot[j, 0] * rays[i, 0] + rot[j, 1] * rays[i, 1] + rot[j, 2] * rays[i, 2]
+            xy[i, 0], xy[i, 1] = q[0] / q[2], q[1] / q[2]
+        sel = xy[use]
+        cx, cy, r, r_std, c_std = _circle_fit(sel[:, 0].copy(), sel[:, 1].copy())
+        c[0], c[1] = cx, cy
+        new = np.empty(3)
+        for k in range(3):
+            new[k] = rot[0, k] * cx + rot[1, k] * cy + rot[2, k]
+        axis = new / math.sqrt(new[0] ** 2 + new[1] ** 2 + new[2] ** 2)
+        if it == 1:
+            # Start from the circle most of the outline agrees with, not the average of limb
+            # and leaf edges.
+            limb = _limb_points(xy, f_px, 3.0 * r)
+            if limb.sum() >= min_free_px and not limb.all():
+                use = limb
+                continue
+        if it >= 2:
+            res_px = np.empty(m)
+            for i in range(m):
+                res_px[i] = (math.sqrt((xy[i, 0] - cx) ** 2 + (xy[i, 1] - cy) ** 2) - r) * f_px
+            sig = 1.4826 * np.median(np.abs(res_px[use]))
+            keep = res_px > -max(inner_trim_px, 2.5 * sig)
+            if keep.sum() < min_free_px or np.array_equal(keep, use):
+                break
+            use = keep
+    return axis, rot, xy, use, c, r, r_std, c_std
 
 
 def sphere_from_cone(tan_alpha: float, front_distance: float) -> tuple[float, float]:

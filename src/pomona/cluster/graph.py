@@ -14,13 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
+from pomona._jit import njit
 from pomona.errors import InputError
-
-# Bound on the (sources x n) float64 block one bounded-Dijkstra call writes, in elements (32 MiB).
-_BLOCK_ELEMENTS = 4_000_000
 
 
 def check_points(points: np.ndarray, what: str = "points") -> np.ndarray:
@@ -68,9 +65,20 @@ def neighbor_graph(
 
     Returns:
         (N, N) ``scipy.sparse.csr_matrix`` of float64 edge lengths (metres), symmetric, without
-        self-loops; duplicate points are joined by explicit zero-length edges.
+        self-loops, sorted indices; duplicate points are joined by explicit zero-length edges.
     """
     p = check_points(points)
+    n = len(p)
+    indptr, indices, data = _graph_arrays(p, n_neighbors, graph_radius, max_edge)
+    g = sp.csr_matrix((data, indices, indptr), shape=(n, n))
+    g.has_sorted_indices = True
+    return g
+
+
+def _graph_arrays(
+    p: np.ndarray, n_neighbors: int | None, graph_radius: float | None, max_edge: float | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`neighbor_graph` of checked points as CSR arrays ``(indptr, indices, data)``."""
     n = len(p)
     if n_neighbors is None and graph_radius is None:
         raise InputError("neighbor_graph: give n_neighbors, graph_radius or both")
@@ -82,7 +90,7 @@ def neighbor_graph(
     if max_edge is not None:
         cap = min(cap, _check_positive(max_edge, "max_edge"))
     if n < 2:
-        return sp.csr_matrix((n, n), dtype=float)
+        return np.zeros(n + 1, np.int64), np.zeros(0, np.int64), np.zeros(0)
     tree = cKDTree(p)
     if n_neighbors is None:
         coo = tree.sparse_distance_matrix(tree, cap, output_type="coo_matrix")
@@ -92,19 +100,58 @@ def neighbor_graph(
         dist, idx = tree.query(p, k=k, distance_upper_bound=cap)
         rows = np.repeat(np.arange(n), k)
         cols, w = idx.ravel(), dist.ravel()
-        keep = np.isfinite(w)  # missing neighbours (beyond the cap) come back as inf / index n
-        rows, cols, w = rows[keep], cols[keep], w[keep]
-    keep = rows != cols
-    rows, cols, w = rows[keep], cols[keep], w[keep]
-    # Symmetrise as a union: both directions of every edge, duplicates collapsed (equal weights).
-    r = np.concatenate([rows, cols]).astype(np.int64)
-    c = np.concatenate([cols, rows]).astype(np.int64)
-    ww = np.concatenate([w, w])
-    key = r * n + c
-    _, first = np.unique(key, return_index=True)
-    g = sp.csr_matrix((ww[first], (r[first], c[first])), shape=(n, n))
-    g.sort_indices()
-    return g
+    # Missing neighbours (beyond the cap) come back as inf / index n; self-loops go too.
+    return _symmetric_csr(
+        np.asarray(rows, np.int64), np.asarray(cols, np.int64), np.asarray(w, np.float64), n
+    )
+
+
+@njit
+def _symmetric_csr(rows, cols, w, n):
+    """CSR arrays ``(indptr, indices, data)`` of the union of the directed edges ``rows[e] ->
+    cols[e]`` (length ``w[e]``) and their reverses, sorted by row then column, an edge given
+    twice kept once (the first given, reverses after all the edges as given); edges of infinite
+    length and self-loops are left out. Bucketed by row, each row insertion-sorted (rows hold a
+    few neighbours each)."""
+    m = len(rows)
+    indptr = np.zeros(n + 1, np.int64)
+    for e in range(m):
+        if rows[e] != cols[e] and np.isfinite(w[e]):
+            indptr[rows[e] + 1] += 1
+            indptr[cols[e] + 1] += 1
+    for i in range(n):
+        indptr[i + 1] += indptr[i]
+    fill = indptr[:-1].copy()
+    indices = np.empty(indptr[n], np.int64)
+    data = np.empty(indptr[n])
+    for rev in range(2):
+        for e in range(m):
+            if rows[e] == cols[e] or not np.isfinite(w[e]):
+                continue
+            a, b = (cols[e], rows[e]) if rev else (rows[e], cols[e])
+            k = fill[a]
+            indices[k], data[k] = b, w[e]
+            fill[a] += 1
+    # Each row: a stable insertion sort by column, then the first of equal columns kept.
+    j = 0
+    for r in range(n):
+        lo, hi = indptr[r], indptr[r + 1]
+        for k in range(lo + 1, hi):
+            c, d = indices[k], data[k]
+            i = k
+            while i > lo and indices[i - 1] > c:
+                indices[i], data[i] = indices[i - 1], data[i - 1]
+                i -= 1
+            indices[i], data[i] = c, d
+        start = j
+        for k in range(lo, hi):
+            if k > lo and indices[k] == indices[k - 1]:
+                continue
+            indices[j], data[j] = indices[k], data[k]
+            j += 1
+        indptr[r] = start
+    indptr[n] = j
+    return indptr, indices[:j], data[:j]
 
 
 def bounded_geodesics(
@@ -112,8 +159,10 @@ def bounded_geodesics(
 ) -> tuple[sp.csr_matrix, np.ndarray | None]:
     """Shortest-path distances up to ``max_eps`` over a neighbour graph (bounded Dijkstra).
 
-    Runs :func:`scipy.sparse.csgraph.dijkstra` with ``limit=max_eps`` from blocks of sources, so
-    that no dense ``n x n`` array is ever held (a block is at most 32 MiB).
+    One Dijkstra search per source in a compiled loop (:mod:`pomona._jit`) that stops at
+    ``max_eps`` and writes only the points it reached: memory and time grow with the number of
+    pairs within ``max_eps``, never with ``n x n``. The distances are those of
+    :func:`scipy.sparse.csgraph.dijkstra` with ``limit=max_eps`` (the same sums, bit for bit).
 
     Args:
         graph: (N, N) sparse, symmetric, non-negative edge lengths (see :func:`neighbor_graph`).
@@ -137,32 +186,107 @@ def bounded_geodesics(
         raise InputError("graph has negative edge lengths")
     if min_samples is not None and min_samples < 1:
         raise InputError(f"min_samples must be >= 1, got {min_samples}")
-    core = None if min_samples is None else np.full(n, np.inf)
-    block = max(1, _BLOCK_ELEMENTS // max(n, 1))
-    rows_l, cols_l, data_l = [], [], []
-    for start in range(0, n, block):
-        src = np.arange(start, min(start + block, n))
-        # The graph is symmetric already: directed=True avoids re-symmetrising on every call.
-        d = dijkstra(g, directed=True, indices=src, limit=max_eps)
-        if core is not None and min_samples <= n:
-            core[src] = np.partition(d, min_samples - 1, axis=1)[:, min_samples - 1]
-        r, c = np.nonzero(d <= max_eps)
-        rows_l.append(r + start)
-        cols_l.append(c)
-        data_l.append(d[r, c])
-    if n == 0:
-        return sp.csr_matrix((0, 0), dtype=float), core
-    rows = np.concatenate(rows_l)
-    cols = np.concatenate(cols_l)
-    data = np.concatenate(data_l)
-    indptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
-    # np.nonzero walks each block row-major, so entries are already grouped by row, columns sorted.
-    dist = sp.csr_matrix((data, cols, indptr), shape=(n, n))
+    g.sum_duplicates()  # canonical CSR: one entry per edge
+    indptr, indices, data, core = _bounded_dijkstra(
+        np.asarray(g.indptr, np.int64),
+        np.asarray(g.indices, np.int64),
+        np.asarray(g.data, np.float64),
+        max_eps,
+        0 if min_samples is None else int(min_samples),
+    )
+    dist = sp.csr_matrix((data, indices, indptr), shape=(n, n))
     dist.has_sorted_indices = True
-    if core is not None:
-        core[core > max_eps] = np.inf
-    return dist, core
+    return dist, (None if min_samples is None else core)
+
+
+@njit
+def _bounded_dijkstra(indptr, indices, weights, limit, min_samples):
+    """Dijkstra from every point of the CSR graph ``(indptr, indices, weights)``, bounded by
+    ``limit``: the CSR arrays ``(indptr, indices, data)`` of the distances within ``limit``
+    (each row's columns sorted, the diagonal as zeros) and the (N,) distance of each point's
+    ``min_samples``-th nearest point counting itself (inf where fewer lie within ``limit``, or
+    ``min_samples`` is 0). A binary heap of (distance, point) with stale entries skipped; the
+    points a search touched are reset after it, so one search costs what it reaches."""
+    n = len(indptr) - 1
+    dist = np.full(n, np.inf)
+    done = np.zeros(n, np.bool_)
+    touched = np.empty(n, np.int64)
+    settled = np.empty(n, np.int64)
+    hd = np.empty(len(indices) + 1)  # every push follows an improvement along one edge
+    hq = np.empty(len(indices) + 1, np.int64)
+    core = np.full(n, np.inf)
+    out_ptr = np.zeros(n + 1, np.int64)
+    out_idx = np.empty(max(16, 16 * n), np.int64)
+    out_d = np.empty(len(out_idx))
+    total = 0
+    for s in range(n):
+        dist[s] = 0.0
+        touched[0] = s
+        nt, ns = 1, 0
+        hd[0], hq[0] = 0.0, s
+        size = 1
+        while size > 0:
+            d, q = hd[0], hq[0]
+            size -= 1
+            hd[0], hq[0] = hd[size], hq[size]
+            i = 0
+            while True:  # sift the moved entry down
+                a, b, m = 2 * i + 1, 2 * i + 2, i
+                if a < size and hd[a] < hd[m]:
+                    m = a
+                if b < size and hd[b] < hd[m]:
+                    m = b
+                if m == i:
+                    break
+                hd[i], hd[m] = hd[m], hd[i]
+                hq[i], hq[m] = hq[m], hq[i]
+                i = m
+            if done[q]:
+                continue
+            done[q] = True
+            settled[ns] = q
+            ns += 1
+            for e in range(indptr[q], indptr[q + 1]):
+                v = indices[e]
+                nd = d + weights[e]
+                if done[v] or not nd <= limit or not nd < dist[v]:
+                    continue
+                if dist[v] == np.inf:
+                    touched[nt] = v
+                    nt += 1
+                dist[v] = nd
+                i = size  # push, and sift it up
+                hd[i], hq[i] = nd, v
+                size += 1
+                while i > 0:
+                    par = (i - 1) // 2
+                    if not hd[i] < hd[par]:
+                        break
+                    hd[i], hd[par] = hd[par], hd[i]
+                    hq[i], hq[par] = hq[par], hq[i]
+                    i = par
+        # Points settle in order of distance: the min_samples-th settled is the core distance.
+        if 0 < min_samples <= ns:
+            core[s] = dist[settled[min_samples - 1]]
+        if total + ns > len(out_idx):
+            grow = max(2 * len(out_idx), total + ns)
+            out_idx = np.concatenate((out_idx[:total], np.empty(grow - total, np.int64)))
+            out_d = np.concatenate((out_d[:total], np.empty(grow - total)))
+        for j in range(ns):  # insertion sort of the (few) points reached, by index
+            v = settled[j]
+            i = total + j
+            while i > total and out_idx[i - 1] > v:
+                out_idx[i] = out_idx[i - 1]
+                i -= 1
+            out_idx[i] = v
+        for j in range(total, total + ns):
+            out_d[j] = dist[out_idx[j]]
+        total += ns
+        out_ptr[s + 1] = total
+        for j in range(nt):
+            dist[touched[j]] = np.inf
+            done[touched[j]] = False
+    return out_ptr, out_idx[:total], out_d[:total], core
 
 
 def geodesic_distances(

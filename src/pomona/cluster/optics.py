@@ -15,10 +15,10 @@ come from a sparse matrix holding only the pairs within ``max_eps``, and the nex
 with a binary heap in a compiled loop (:mod:`pomona._jit`), so one step costs O(neighbours x
 log(edges)) instead of O(n).
 
-Clusters are then extracted from the reachability plot with scikit-learn's
-``cluster_optics_dbscan`` (a threshold ``eps``, DBSCAN-like; by default "auto", 1.2 x the median
-core distance) or ``cluster_optics_xi`` (the xi method), then noise points are attached to their
-OPTICS predecessor's cluster.
+Clusters are then extracted from the reachability plot by a threshold ``eps`` (DBSCAN-like, the
+rule of scikit-learn's ``cluster_optics_dbscan``, compiled; by default "auto", 1.2 x the median
+core distance) or with scikit-learn's ``cluster_optics_xi`` (the xi method), then noise points are
+attached to their OPTICS predecessor's cluster.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from pomona._jit import njit
-from pomona.cluster.graph import bounded_geodesics, check_points, neighbor_graph
+from pomona.cluster.graph import _bounded_dijkstra, _graph_arrays, check_points
 from pomona.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -166,9 +166,17 @@ def optics_ordering(
         core = np.array(core_distances, dtype=float, copy=True)
         if core.shape != (n,):
             raise InputError(f"core_distances must have shape ({n},), got {core.shape}")
+    return _ordering(indptr, indices, data, core, max_eps)
+
+
+def _ordering(
+    indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, core: np.ndarray, max_eps: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`optics_ordering` of the CSR arrays of checked distances (sorted indices) and core
+    distances ``core`` (N,), which it rounds in place."""
+    n = len(core)
     core[core > max_eps] = np.inf
     np.around(core, decimals=_DECIMALS, out=core)
-
     reach = np.full(n, np.inf)
     pred = np.full(n, -1, dtype=np.int64)
     ordering = np.empty(n, dtype=np.int64)
@@ -270,14 +278,55 @@ def _resolve_size(size: int | float, n: int, name: str) -> int:
     return max(2, math.ceil(f * n))
 
 
-def _relabel_by_size(labels: np.ndarray, min_size: int) -> np.ndarray:
-    out = np.full(labels.shape, -1, dtype=np.int64)
-    ids, counts = np.unique(labels[labels >= 0], return_counts=True)
-    keep = counts >= min_size
-    ids, counts = ids[keep], counts[keep]
-    for new, old in enumerate(ids[np.argsort(-counts, kind="stable")]):
-        out[labels == old] = new
+@njit
+def _relabel_by_size(labels, min_size):
+    """Labels (N,) renumbered by decreasing cluster size (ties: the smaller old label first),
+    clusters under ``min_size`` points made noise (-1)."""
+    top = labels.max() + 1 if labels.size else 0
+    counts = np.zeros(max(top, 1), np.int64)
+    for lab in labels:
+        if lab >= 0:
+            counts[lab] += 1
+    order = np.argsort(-counts, kind="mergesort")
+    new = np.full(max(top, 1), -1, np.int64)
+    k = 0
+    for old in order:
+        if counts[old] >= min_size and counts[old] > 0:
+            new[old] = k
+            k += 1
+    out = np.full(labels.shape, -1, np.int64)
+    for i in range(len(labels)):
+        if labels[i] >= 0:
+            out[i] = new[labels[i]]
     return out
+
+
+@njit
+def _dbscan_labels(ordering, reachability, core_distances, eps):
+    """scikit-learn's ``cluster_optics_dbscan`` rule, written out (its parameter checks cost
+    more than the rule on a frustum): a new cluster starts at each point, in OPTICS order,
+    whose reachability exceeds ``eps`` and whose core distance does not; a point reached
+    beyond ``eps`` that is no core point at ``eps`` is noise."""
+    n = len(ordering)
+    labels = np.empty(n, np.int64)
+    k = -1
+    for i in ordering:
+        far = reachability[i] > eps
+        if far and core_distances[i] <= eps:
+            k += 1
+        labels[i] = -1 if far and not core_distances[i] <= eps else k
+    return labels
+
+
+@njit
+def _attach_noise(labels, ordering, predecessor):
+    """Each noise point, in OPTICS order, takes its predecessor's cluster (chains propagate)."""
+    for i in ordering:
+        if labels[i] < 0:
+            q = predecessor[i]
+            if q >= 0 and labels[q] >= 0:
+                labels[i] = labels[q]
+    return labels
 
 
 def extract_clusters(
@@ -299,7 +348,7 @@ def extract_clusters(
         min_samples: as used for the ordering.
         xi: minimum relative steepness of a cluster's edges in the reachability plot, in (0, 1)
             (scikit-learn's ``cluster_optics_xi``); excludes ``eps``.
-        eps: reachability threshold in metres (DBSCAN-like, scikit-learn's
+        eps: reachability threshold in metres (DBSCAN-like, the rule of scikit-learn's
             ``cluster_optics_dbscan``), or "auto" (the default when ``xi`` is None too):
             ``AUTO_EPS_FACTOR`` (1.2) times the median finite core distance, i.e. just above the
             typical spacing of the densest surface; the seams between touching fruits, sampled
@@ -315,7 +364,7 @@ def extract_clusters(
         noise; the (C, 2) xi cluster hierarchy (None for a threshold); the threshold used in
         metres (None for xi).
     """
-    from sklearn.cluster import cluster_optics_dbscan, cluster_optics_xi
+    from sklearn.cluster import cluster_optics_xi
 
     n = len(ordering)
     if xi is not None and eps is not None:
@@ -336,8 +385,11 @@ def extract_clusters(
             raise InputError(f"eps must be a positive threshold in metres, got {eps!r}")
         if n < max(min_samples, size):
             return np.full(n, -1, dtype=np.int64), None, eps
-        labels = cluster_optics_dbscan(
-            reachability=reachability, core_distances=core_distances, ordering=ordering, eps=eps
+        labels = _dbscan_labels(
+            np.asarray(ordering, np.int64),
+            np.asarray(reachability, np.float64),
+            np.asarray(core_distances, np.float64),
+            eps,
         )
         hierarchy = None
     else:
@@ -355,12 +407,11 @@ def extract_clusters(
             xi=xi,
         )
         hierarchy = np.asarray(hierarchy, dtype=np.int64).reshape(-1, 2)
-    labels = _relabel_by_size(labels, size)
+    labels = _relabel_by_size(np.asarray(labels, np.int64), size)
     if attach_noise:
-        for i in ordering[labels[ordering] < 0]:
-            q = predecessor[i]
-            if q >= 0 and labels[q] >= 0:
-                labels[i] = labels[q]
+        labels = _attach_noise(
+            labels, np.asarray(ordering, np.int64), np.asarray(predecessor, np.int64)
+        )
         labels = _relabel_by_size(labels, 1)
     return labels, hierarchy, eps
 
@@ -437,11 +488,12 @@ def manifold_optics(
             min_cluster_size=size,
             cluster_hierarchy=None if xi is None else np.zeros((0, 2), dtype=np.int64),
         )
-    graph = neighbor_graph(p, n_neighbors=n_neighbors, graph_radius=graph_radius, max_edge=max_eps)
-    dist, core = bounded_geodesics(graph, max_eps, min_samples)
+    # The graph and the distances as CSR arrays, straight from one compiled stage to the next.
+    graph = _graph_arrays(p, n_neighbors, graph_radius, max_eps)
+    indptr, indices, data, core = _bounded_dijkstra(*graph, max_eps, min_samples)
     del graph
-    ordering, core, reach, pred = optics_ordering(dist, min_samples, max_eps, core)
-    del dist
+    ordering, core, reach, pred = _ordering(indptr, indices, data, core, max_eps)
+    del indptr, indices, data
     labels, hierarchy, eps_used = extract_clusters(
         ordering,
         reach,

@@ -30,12 +30,12 @@ from pomona._rng import RngLike, as_rng
 from pomona.errors import FitError, InputError
 from pomona.fit.sphere import (
     SphereFit,
-    _check_not_flat,
+    _check_spread,
     _lm_sphere,
-    _sphere_covariance,
+    _residuals_and_covariance,
+    _rms,
     _std_from_cov,
     as_points,
-    distances,
 )
 
 log = logging.getLogger(__name__)
@@ -139,7 +139,14 @@ def voxel_downsample(p: np.ndarray, resolution: float) -> tuple[np.ndarray, np.n
         centroids (M, 3), inverse (N,) int (voxel of each input point), counts (M,) int.
     """
     keys = np.floor((p - p.min(axis=0)) / resolution).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    # One integer per voxel (row-major over the occupied box): a 1-D unique, many times
+    # faster than np.unique(axis=0), the same voxels in the same (lexicographic) order.
+    span = keys.max(axis=0) + 1
+    if float(np.prod(span.astype(float))) < 2.0**62:
+        flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+        _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    else:  # a grid too fine for one int64 per voxel
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     m = len(counts)
     cent = np.empty((m, 3))
@@ -267,21 +274,20 @@ def fit_sphere_ransac(
     """
     params = params or RansacParams()
     p_in = as_points(points, what="fit_sphere_ransac")
-    _check_not_flat(p_in, "fit_sphere_ransac")
+    # Centred coordinates keep the squared-norm expansion of the scoring accurate.
+    origin, p, spread = _centred(p_in)
+    _check_spread(spread, len(p_in), "fit_sphere_ransac")
     rng = as_rng(rng)
     n = len(p_in)
-    origin = p_in.mean(axis=0)
-    p = p_in - origin  # centred coordinates keep the squared-norm expansion accurate
     t = float(params.max_distance)
     bounds = params.radius_bounds
 
+    s, inverse, counts = p, None, None
     if params.sampling_resolution is not None:
         s, inverse, counts = voxel_downsample(p, params.sampling_resolution)
         if len(s) < 4:
-            s, inverse, counts = p, np.arange(n), np.ones(n, dtype=np.int64)
-    else:
-        s, inverse, counts = p, np.arange(n), np.ones(n, dtype=np.int64)
-    ss = (s**2).sum(axis=1)
+            s, inverse, counts = p, None, None
+    ss = _squared_norms(s)
     lo, hi = (-math.inf, math.inf) if bounds is None else bounds
 
     best_c: np.ndarray | None = None
@@ -294,17 +300,19 @@ def fit_sphere_ransac(
         b = min(params.batch_size if drawn else 32, needed - drawn)
         b = max(b, min(16, params.max_iterations - drawn))
         drawn += b
-        idx = inverse[rng.integers(0, n, size=(b, 4))]
+        # Drawn like the input points (a voxel as often as it holds points).
+        idx = rng.integers(0, n, size=(b, 4))
+        if inverse is not None:
+            idx = inverse[idx]
         cost, c, r = _best_sample(s, ss, idx, t, lo, hi, best_cost)
         if cost >= best_cost:
             continue
         if params.local_optimisation:
             c, r, cost = _local_optimise(s, c, r, cost, t, lo, hi)
         best_c, best_r, best_cost = c, r, cost
-        w = (
-            counts[_abs_distances(s, c, r) < t].sum() / n
-        )  # inlier probability under the sampling distribution
-        needed = _needed_iterations(float(w), params.confidence, params.max_iterations)
+        # The inlier probability under the sampling distribution.
+        w = _inlier_share(s, np.empty(0, np.int64) if counts is None else counts, c, r, t) / n
+        needed = _needed_iterations(w, params.confidence, params.max_iterations)
 
     need = params.support_needed(n)
     if best_c is None:
@@ -327,12 +335,42 @@ def fit_sphere_ransac(
         center=c + origin,
         radius=float(r),
         inliers=inl,
-        rmse=float(np.sqrt(np.mean(res_in**2))),
+        rmse=_rms(res_in),
         center_std=cstd,
         radius_std=rstd,
         n_points=n,
         method="ransac",
     )
+
+
+@njit
+def _centred(p):
+    """``(mean (3,), p - mean (N, 3), singular values (3,) of p - mean)`` of (N, 3) points."""
+    origin = np.empty(3)
+    for d in range(3):
+        origin[d] = p[:, d].mean()
+    q = p - origin
+    return origin, q, np.linalg.svd(q, full_matrices=False)[1]
+
+
+@njit
+def _squared_norms(s):
+    out = np.empty(s.shape[0])
+    for m in range(s.shape[0]):
+        out[m] = s[m, 0] ** 2 + s[m, 1] ** 2 + s[m, 2] ** 2
+    return out
+
+
+@njit
+def _inlier_share(s, counts, c, r, t):
+    """How many input points lie within ``t`` of the sphere: the points ``s`` (M, 3) within it,
+    each counted ``counts[m]`` times (voxel centroids) or once (``counts`` empty)."""
+    res = _abs_distances(s, c, r)
+    total = 0.0
+    for m in range(s.shape[0]):
+        if res[m] < t:
+            total += counts[m] if counts.size else 1.0
+    return total
 
 
 def _final_refine(
@@ -349,24 +387,25 @@ def _final_refine(
     Returns center, radius, inliers (N,) bool, inlier residuals and the (4, 4) covariance.
     """
     lo, hi = (-math.inf, math.inf) if bounds is None else bounds
-    p = np.ascontiguousarray(p, dtype=np.float64)
-    c, r, fitted, inl = _refine_rounds(
-        p, np.array(center, dtype=np.float64), float(radius), t, lo, hi, rounds
+    return _refine_rounds(
+        np.ascontiguousarray(p, dtype=np.float64),
+        np.array(center, dtype=np.float64),
+        float(radius),
+        t,
+        lo,
+        hi,
+        rounds,
     )
-    cov = np.full((4, 4), np.inf)
-    if fitted is not None:
-        _res, cov = _sphere_covariance(p[fitted], c, r)
-    res_in = distances(p[inl], c) - r
-    return c, r, inl, res_in, cov
 
 
 @njit
 def _refine_rounds(p, c, r, t, lo, hi, rounds):
-    """The loop of :func:`_final_refine`: (centre, radius, the inliers of the last accepted
-    refinement or None, the final inliers)."""
+    """The compiled :func:`_final_refine`: (centre, radius, the final inliers, their residuals,
+    the covariance of the last accepted refinement on its inliers, inf if none was)."""
     no_weights = np.empty(0)
     inl = _abs_distances(p, c, r) < t
-    fitted = None
+    fitted = inl
+    refined = False
     for _ in range(rounds):
         if np.count_nonzero(inl) < 5:
             break
@@ -374,9 +413,17 @@ def _refine_rounds(p, c, r, t, lo, hi, rounds):
         r_new = abs(r_new)
         if not lo <= r_new <= hi:
             break
-        c, r, fitted = c_new, r_new, inl
+        c, r, fitted, refined = c_new, r_new, inl, True
         new_inl = _abs_distances(p, c, r) < t
         if np.array_equal(new_inl, inl):
             break
         inl = new_inl
-    return c, r, fitted, inl
+    cov = np.full((4, 4), np.inf)
+    if refined:
+        cov = _residuals_and_covariance(p[fitted], no_weights, c, r)[1]
+    q = p[inl]
+    res_in = np.empty(q.shape[0])
+    for i in range(q.shape[0]):
+        dx, dy, dz = q[i, 0] - c[0], q[i, 1] - c[1], q[i, 2] - c[2]
+        res_in[i] = math.sqrt(dx * dx + dy * dy + dz * dz) - r
+    return c, r, inl, res_in, cov

@@ -97,16 +97,28 @@ def as_points(points: np.ndarray, *, what: str = "points", min_points: int = 4) 
 
 def _check_not_flat(p: np.ndarray, what: str) -> None:
     """Raise :class:`InputError` when the points are coplanar or collinear (no sphere exists)."""
-    q = p - p.mean(axis=0)
-    s = np.linalg.svd(q, compute_uv=False)
+    _check_spread(_spread(np.ascontiguousarray(p, dtype=np.float64)), len(p), what)
+
+
+def _check_spread(s: np.ndarray, n: int, what: str) -> None:
+    """:func:`_check_not_flat` given the (3,) singular values ``s`` of ``n`` centred points."""
     if s[0] == 0.0:
-        raise InputError(f"{what}: all {len(p)} points coincide; a sphere needs spread-out points")
+        raise InputError(f"{what}: all {n} points coincide; a sphere needs spread-out points")
     if s[2] <= _FLAT_RATIO * s[0]:
         kind = "collinear" if s[1] <= _FLAT_RATIO * s[0] else "coplanar"
         raise InputError(
-            f"{what}: the {len(p)} points are {kind}, so no sphere is defined by them; "
+            f"{what}: the {n} points are {kind}, so no sphere is defined by them; "
             "a sphere fit needs points on a curved surface"
         )
+
+
+@njit
+def _spread(p):
+    """(3,) singular values of the (N, 3) points ``p`` about their mean, largest first."""
+    q = p.copy()
+    for d in range(3):
+        q[:, d] -= q[:, d].mean()
+    return np.linalg.svd(q, full_matrices=False)[1]
 
 
 def distances(points: np.ndarray, center: np.ndarray) -> np.ndarray:
@@ -223,12 +235,24 @@ def _sphere_covariance(
     covariance (4, 4) of (cx, cy, cz, R) there, m^2 (inf where singular)."""
     p = np.ascontiguousarray(p, dtype=np.float64)
     ww = np.empty(0) if w is None else np.ascontiguousarray(w, dtype=np.float64)
-    res, h, _g, sq = _normal_matrix(p, ww, np.asarray(c, dtype=np.float64), float(r))
-    s2 = sq / max(len(p) - 4, 1)
-    try:
-        cov = np.linalg.inv(h) * s2
-    except np.linalg.LinAlgError:
-        cov = np.full((4, 4), np.inf)
+    return _residuals_and_covariance(p, ww, np.asarray(c, dtype=np.float64), float(r))
+
+
+@njit
+def _residuals_and_covariance(p, w, c, r):
+    """The compiled :func:`_sphere_covariance`: ``s^2 (J^T W J)^-1`` by Gaussian elimination,
+    one column at a time (inf where ``J^T W J`` is singular)."""
+    res, h, _g, sq = _normal_matrix(p, w, c, r)
+    s2 = sq / max(p.shape[0] - 4, 1)
+    cov = np.empty((4, 4))
+    e = np.zeros(4)
+    for k in range(4):
+        e[:] = 0.0
+        e[k] = 1.0
+        col, ok = solve_small(h, e)
+        if not ok:
+            return res, np.full((4, 4), np.inf)
+        cov[:, k] = col * s2
     return res, cov
 
 
@@ -276,8 +300,26 @@ def refine_sphere(
 
 
 def _std_from_cov(cov: np.ndarray) -> tuple[np.ndarray, float]:
-    diag = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    """Standard errors ``(centre (3,), radius)`` from a (4, 4) covariance."""
+    diag = _std_diag(np.ascontiguousarray(cov, dtype=np.float64))
     return diag[:3].copy(), float(diag[3])
+
+
+@njit
+def _std_diag(cov):
+    out = np.empty(4)
+    for k in range(4):
+        out[k] = math.sqrt(max(cov[k, k], 0.0))
+    return out
+
+
+@njit
+def _rms(x):
+    """Root mean square of a non-empty 1-D array."""
+    s = 0.0
+    for v in x:
+        s += v * v
+    return math.sqrt(s / len(x))
 
 
 def fit_sphere_lsq(points: np.ndarray, *, weights: np.ndarray | None = None) -> SphereFit:
