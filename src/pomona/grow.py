@@ -106,10 +106,10 @@ def grow_masks(
             grown = _grow_one(win, m, c, r, tol, depth, intrinsics, claimed, chroma)
             if grown is None:
                 break
-            area = int(m.sum())
+            area = np.count_nonzero(m)
             win, m, added = grown
             pts = np.concatenate([pts, added])
-            if int(m.sum()) < (1.0 + _REGROW_SHARE) * area:
+            if np.count_nonzero(m) < (1.0 + _REGROW_SHARE) * area:
                 break
             # The mask had stopped well short of the fruit, so its sphere is that of a cap and
             # small: refit it on the grown fruit (its points near the old sphere), look again.

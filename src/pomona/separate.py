@@ -36,6 +36,7 @@ from pomona.errors import PomonaError
 from pomona.fit import detect_spheres, fit_sphere_ransac
 from pomona.fit.sphere import distances
 from pomona.frustum import Frustum
+from pomona.voxels import voxel_groups
 
 if TYPE_CHECKING:
     from pomona.pipelines.rgbd import RGBDConfig
@@ -132,7 +133,7 @@ def trim_mask(
     if not drop.any():
         return mask
     out = mask & ~drop[lab]
-    return out if out.sum() >= 0.5 * area else mask
+    return out if np.count_nonzero(out) >= 0.5 * area else mask
 
 
 def _fruit_clusters(points: np.ndarray, labels: np.ndarray, config: RGBDConfig) -> list[np.ndarray]:
@@ -163,7 +164,9 @@ def _solidity(mask: np.ndarray) -> float:
 
     pts = cv2.findNonZero(mask.astype(np.uint8))
     hull = cv2.convexHull(pts)
-    return float(mask.sum()) / max(cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True), 1.0)
+    return float(np.count_nonzero(mask)) / max(
+        cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True), 1.0
+    )
 
 
 def should_cluster(
@@ -207,9 +210,7 @@ def cluster_frustum(
     Args:
         points: (N, 3) centre-view points, metres; points_cam: the same in the camera frame.
     """
-    keys = np.floor(points / cfg.cluster_voxel).astype(np.int64)
-    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.ravel()
+    first, inverse, _counts = voxel_groups(np.floor(points / cfg.cluster_voxel))
     reps = first
     if len(reps) > cfg.max_cluster_points:
         reps = np.sort(rng.choice(reps, cfg.max_cluster_points, replace=False))
@@ -288,7 +289,7 @@ def _colour_spheres(p: np.ndarray, ab: np.ndarray, params, rng: np.random.Genera
         return []
     spheres = []
     for part in (~side, side):
-        if part.sum() < max(60, MIN_SPHERE_SHARE * len(p)):
+        if np.count_nonzero(part) < max(60, MIN_SPHERE_SHARE * len(p)):
             return []
         try:
             spheres.append(fit_sphere_ransac(p[part], params, rng=rng))
@@ -424,10 +425,10 @@ def leftovers(
     out = []
     for k in range(1, n + 1):
         sel = on == k
-        if int(sel.sum()) < cfg.min_points:
+        if np.count_nonzero(sel) < cfg.min_points:
             continue
         region = lab == k
         z = float(median(frustum.points_cam[sel, 2]))
-        if int(region.sum()) * (z / f_px) ** 2 >= least:
+        if np.count_nonzero(region) * (z / f_px) ** 2 >= least:
             out.append((region, sel))
     return out

@@ -365,7 +365,7 @@ def _fit_fruit_ellipse(
         res = _ellipse_residuals(xy, x, scale, no_jac) * _EDGE_NOISE_PX  # pixels, < 0 inside
         spread = 1.4826 * float(median(np.abs(res)))
         keep = res > -max(inner_trim_px, 2.5 * spread)
-        if keep.sum() < 12:
+        if np.count_nonzero(keep) < 12:
             pts = old
             break
         pts = xy[keep]
@@ -541,13 +541,13 @@ def _free_edges(
         return cnt, free, normal
     depth = np.asarray(depth_m, dtype=float)
     inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2).astype(bool)
-    core = inner if inner.sum() >= 5 else mask
+    core = inner if np.count_nonzero(inner) >= 5 else mask
     zf = depth[core]
     zf = zf[np.isfinite(zf) & (zf > 0)]
     if len(zf) == 0:
         return cnt, free, normal
     z_front = float(median(zf))
-    radius_m = math.sqrt(mask.sum() / math.pi) * z_front / f_px
+    radius_m = math.sqrt(np.count_nonzero(mask) / math.pi) * z_front / f_px
     limb = z_front + 0.5 * radius_m
     occ = np.zeros((0, 0), np.bool_) if occupied is None else np.asarray(occupied, bool)
     _probe_outside(cnt, normal, mask, depth, occ, limb, np.asarray(probe_px, np.int64), free)
@@ -626,7 +626,7 @@ def fit_silhouette(
         raise InputError(f"silhouette: colour {np.shape(color)} and mask {mask.shape} differ")
     f_px = 0.5 * (intrinsics.fx + intrinsics.fy)
     cnt, free, normal = _free_edges(mask, depth_m, f_px=f_px, occupied=occupied, probe_px=(2, 3, 4))
-    n_free = int(free.sum())
+    n_free = np.count_nonzero(free)
     frac = n_free / max(len(cnt), 1)
     if n_free < min_free_px or frac < min_free_fraction:
         raise FitError(
@@ -663,7 +663,7 @@ def fit_silhouette(
     )
     xy_free = xy
     xy = xy[use]
-    n_free = int(use.sum())
+    n_free = np.count_nonzero(use)
     resid = _dist2(xy, c) - r
     # Remove the half-pixel inward bias of contour pixels (in tangent units: pixels / f).
     tan_r = r + bias
@@ -707,7 +707,7 @@ def fit_silhouette(
         rmse_px=float(np.sqrt(np.mean(resid**2)) * f_px),
         tan_radius_std=float(r_std),
         tan_center_std=float(c_std),
-        mask_area_px=int(mask.sum()),
+        mask_area_px=np.count_nonzero(mask),
         full_area_px=float(full_area),
     )
 

@@ -183,7 +183,7 @@ def _distance_from_depth(
     v, u = np.nonzero(mask)
     z = depth_m[v, u].astype(float)
     ok = np.isfinite(z) & (z > 0)
-    if ok.sum() < 3:
+    if np.count_nonzero(ok) < 3:
         return None
     u, v, z = u[ok], v[ok], z[ok]
     rays = np.column_stack(
@@ -197,15 +197,15 @@ def _distance_from_depth(
     t_a = float(sil.tan_axes[0]) if tan_alpha is None else float(tan_alpha)
     sin_a = t_a / math.sqrt(1.0 + t_a**2)
     core = sin_t < core_fraction * sin_a
-    if core.sum() < 3:
+    if np.count_nonzero(core) < 3:
         core = sin_t < 0.9 * sin_a
-        if core.sum() < 3:
+        if np.count_nonzero(core) < 3:
             return None
     denom = cos_t[core] - np.sqrt(sin_a**2 - sin_t[core] ** 2)
     d_est = dist[core] / denom
     med = float(median(d_est))
     mad = float(median(np.abs(d_est - med))) * 1.4826
-    return med, mad * math.sqrt(math.pi / 2) / math.sqrt(len(d_est)), int(core.sum())
+    return med, mad * math.sqrt(math.pi / 2) / math.sqrt(len(d_est)), np.count_nonzero(core)
 
 
 def _depth_gap(points: np.ndarray, center: np.ndarray, radius: float) -> float:
@@ -477,7 +477,7 @@ def measure_fruit_rgbd(
             method = "sphere+ray"
         dist = float(np.linalg.norm(center))
         area_full = math.pi * (intrinsics.fx * r / max(dist - r, 1e-6)) ** 2
-        vis = float(min(1.0, mask.sum() / area_full))
+        vis = float(min(1.0, np.count_nonzero(mask) / area_full))
     confidence = _confidence(d_se, diam)
     return FruitEstimate(
         center=np.asarray(center, float),

@@ -37,6 +37,7 @@ from pomona.fit.sphere import (
     _std_from_cov,
     as_points,
 )
+from pomona.voxels import voxel_groups
 
 log = logging.getLogger(__name__)
 
@@ -139,15 +140,7 @@ def voxel_downsample(p: np.ndarray, resolution: float) -> tuple[np.ndarray, np.n
         centroids (M, 3), inverse (N,) int (voxel of each input point), counts (M,) int.
     """
     keys = np.floor((p - p.min(axis=0)) / resolution).astype(np.int64)
-    # One integer per voxel (row-major over the occupied box): a 1-D unique, many times
-    # faster than np.unique(axis=0), the same voxels in the same (lexicographic) order.
-    span = keys.max(axis=0) + 1
-    if float(np.prod(span.astype(float))) < 2.0**62:
-        flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-        _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    else:  # a grid too fine for one int64 per voxel
-        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
+    _first, inverse, counts = voxel_groups(keys)
     m = len(counts)
     cent = np.empty((m, 3))
     for k in range(3):

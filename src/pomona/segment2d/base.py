@@ -78,7 +78,7 @@ class Instance:
     @property
     def area(self) -> int:
         """Number of mask pixels."""
-        return int(self.mask.sum())
+        return np.count_nonzero(self.mask)
 
 
 @runtime_checkable
