@@ -55,6 +55,7 @@ _LO_HI = np.array([5.0, 90.0])
 
 __all__ = [
     "cluster_frustum",
+    "drop_foreign",
     "join_parts",
     "leftovers",
     "near_points",
@@ -105,15 +106,22 @@ def trim_mask(
     fruit's own limb, where depth sensors mix fruit and background, and stays. Nothing is dropped
     if that would leave under half of the mask.
     """
-    import cv2
-
     if own.all():
         return mask
     foreign = np.zeros(mask.shape, np.uint8)
     px = pixels[~own]
     foreign[px[:, 1], px[:, 0]] = 1
-    mask8 = mask.astype(np.uint8)
-    foreign &= mask8
+    return drop_foreign(mask, foreign, edge_px=edge_px, min_share=min_share)
+
+
+def drop_foreign(
+    mask: np.ndarray, foreign: np.ndarray, *, edge_px: int = 3, min_share: float = 0.04
+) -> np.ndarray:
+    """:func:`trim_mask` given the pixels off the fruit as an (h, w) uint8 image (1 = off)."""
+    import cv2
+
+    mask8 = np.ascontiguousarray(mask, dtype=bool).view(np.uint8)
+    foreign = foreign & mask8
     n, lab, stats, _ = cv2.connectedComponentsWithStats(foreign, connectivity=8)
     if n == 1:
         return mask

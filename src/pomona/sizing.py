@@ -23,13 +23,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pomona._jit import median
+from pomona._jit import median, njit
 from pomona._rng import as_rng
 from pomona.camera import CameraIntrinsics
 from pomona.errors import PomonaError
 from pomona.fit import RansacParams, SphereFit, fit_sphere_ransac
 from pomona.fit.sphere import distances
-from pomona.separate import trim_mask
+from pomona.separate import drop_foreign
 from pomona.silhouette import SilhouetteFit, fit_silhouette
 
 log = logging.getLogger(__name__)
@@ -324,12 +324,41 @@ def trim_to_sphere(
     """``mask`` less the sizeable regions whose depth lies outside the fruit's sphere by more
     than ``TRIM_DISTANCE`` or four times the sphere's RMS residual (noisy depth), see
     :func:`pomona.separate.trim_mask`."""
-    v, u = np.nonzero(mask & np.isfinite(depth_m) & (depth_m > 0))
-    if len(v) == 0:
+    k = intrinsics
+    foreign = _off_sphere(
+        np.ascontiguousarray(mask),
+        np.ascontiguousarray(depth_m, dtype=np.float64),
+        k.fx,
+        k.fy,
+        k.cx,
+        k.cy,
+        np.asarray(sph.center, dtype=np.float64),
+        float(sph.radius),
+        max(TRIM_DISTANCE, 4.0 * sph.rmse),
+    )
+    if foreign is None:
         return mask
-    p = intrinsics.points_at(u, v, depth_m[v, u])
-    own = distances(p, sph.center) - sph.radius < max(TRIM_DISTANCE, 4.0 * sph.rmse)
-    return trim_mask(mask, np.stack([u, v], axis=1), own)
+    return drop_foreign(mask, foreign)
+
+
+@njit
+def _off_sphere(mask, depth, fx, fy, cx, cy, c, r, limit):
+    """(h, w) uint8, 1 at the mask's pixels with depth whose point lies ``limit`` or more
+    outside the sphere (``c`` (3,), ``r``), metres; None where there is none."""
+    h, w = mask.shape
+    out = np.zeros((h, w), np.uint8)
+    any_off = False
+    for v in range(h):
+        for u in range(w):
+            z = depth[v, u]
+            if not mask[v, u] or not (np.isfinite(z) and z > 0):
+                continue
+            x, y = (u - cx) / fx * z, (v - cy) / fy * z
+            dx, dy, dz = x - c[0], y - c[1], z - c[2]
+            if not math.sqrt(dx * dx + dy * dy + dz * dz) - r < limit:
+                out[v, u] = 1
+                any_off = True
+    return out if any_off else None
 
 
 def _fuse(o: _Outline, sph: SphereFit, sil: SilhouetteFit, cfg: SizingConfig):

@@ -272,13 +272,16 @@ def _bounded_dijkstra(indptr, indices, weights, limit, min_samples):
             grow = max(2 * len(out_idx), total + ns)
             out_idx = np.concatenate((out_idx[:total], np.empty(grow - total, np.int64)))
             out_d = np.concatenate((out_d[:total], np.empty(grow - total)))
-        for j in range(ns):  # insertion sort of the (few) points reached, by index
-            v = settled[j]
-            i = total + j
-            while i > total and out_idx[i - 1] > v:
-                out_idx[i] = out_idx[i - 1]
-                i -= 1
-            out_idx[i] = v
+        if ns <= 32:  # the points reached, by index: an insertion sort when they are few
+            for j in range(ns):
+                v = settled[j]
+                i = total + j
+                while i > total and out_idx[i - 1] > v:
+                    out_idx[i] = out_idx[i - 1]
+                    i -= 1
+                out_idx[i] = v
+        else:
+            out_idx[total : total + ns] = np.sort(settled[:ns])
         for j in range(total, total + ns):
             out_d[j] = dist[out_idx[j]]
         total += ns
