@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -97,10 +98,13 @@ class Frustum:
         """True when no pixel of the mask had a valid depth in range."""
         return len(self) == 0
 
-    @property
+    @cached_property
     def points(self) -> np.ndarray:
-        """(N, 3) float64 metres, the points in the centre view (``R @ p`` for each point)."""
-        return self.points_cam @ self.rot_center_from_cam.T
+        """(N, 3) float64 metres, the points in the centre view (``R @ p`` for each point);
+        computed once, read-only."""
+        out = self.points_cam @ self.rot_center_from_cam.T
+        out.setflags(write=False)
+        return out
 
     def to_center(self, points_cam: np.ndarray) -> np.ndarray:
         """(M, 3) camera-frame points (or one (3,) point) -> the centre view, same shape."""
@@ -180,13 +184,15 @@ def frustum_points(
         raise InputError(f"frustum: dilate_px must be a non-negative integer, got {dilate_px!r}")
     if center not in ("box", "centroid"):
         raise InputError(f"frustum: center must be 'box' or 'centroid', got {center!r}")
-    vs, us = np.nonzero(m)
-    if vs.size == 0:
+    extent = _mask_extent(np.ascontiguousarray(m))
+    n_px = int(extent[6])
+    if n_px == 0:
         raise InputError("frustum: the instance mask is empty (no pixel set)")
+    u0, u1, v0, v1, u_sum, v_sum = extent[:6]
     if center == "box":
-        cu, cv = 0.5 * (us.min() + us.max()), 0.5 * (vs.min() + vs.max())
+        cu, cv = 0.5 * (u0 + u1), 0.5 * (v0 + v1)
     else:
-        cu, cv = float(us.mean()), float(vs.mean())
+        cu, cv = u_sum / n_px, v_sum / n_px
     ray = np.array(
         [(cu - intrinsics.cx) / intrinsics.fx, (cv - intrinsics.cy) / intrinsics.fy, 1.0]
     )
@@ -199,16 +205,62 @@ def frustum_points(
         k = 2 * int(dilate_px) + 1
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
         m = cv2.dilate(m.astype(np.uint8), kernel).astype(bool)
-    with np.errstate(invalid="ignore"):
-        sel = m & np.isfinite(depth) & (depth >= lo) & (depth <= hi) & (depth > 0)
-    v, u = np.nonzero(sel)
-    pts = intrinsics.backproject(depth, sel)  # same row-major order as np.nonzero
+    k = intrinsics
+    pts, pixels = _masked_points(
+        np.ascontiguousarray(m), depth, lo, hi, k.fx, k.fy, k.cx, k.cy
+    )  # row-major pixel order, as np.nonzero
     if not len(pts):
-        log.debug("frustum: no valid depth in %s m under a mask of %d pixels", z_range, vs.size)
+        log.debug("frustum: no valid depth in %s m under a mask of %d pixels", z_range, n_px)
     return Frustum(
-        points_cam=pts.reshape(-1, 3),
-        pixels=np.stack([u, v], axis=1).astype(np.int64).reshape(-1, 2),
+        points_cam=pts,
+        pixels=pixels,
         rot_center_from_cam=rot,
         center_ray=ray,
         center_px=np.array([cu, cv], dtype=float),
     )
+
+
+@njit
+def _mask_extent(m):
+    """(7,) float: min and max column, min and max row, the sums of the columns and of the
+    rows, and the count of the set pixels of an (H, W) bool mask (zeros when none is set)."""
+    h, w = m.shape
+    out = np.zeros(7)
+    u0, u1, v0, v1 = w, -1, h, -1
+    su = sv = 0.0
+    n = 0
+    for v in range(h):
+        for u in range(w):
+            if m[v, u]:
+                u0, u1 = min(u0, u), max(u1, u)
+                v0, v1 = min(v0, v), max(v1, v)
+                su += u
+                sv += v
+                n += 1
+    if n:
+        out[0], out[1], out[2], out[3], out[4], out[5], out[6] = u0, u1, v0, v1, su, sv, n
+    return out
+
+
+@njit
+def _masked_points(m, depth, lo, hi, fx, fy, cx, cy):
+    """The camera-frame points (K, 3) metres and pixels (K, 2) int64 (u, v), in row-major
+    order, of the set pixels of ``m`` whose depth is finite, positive and in [lo, hi]."""
+    h, w = m.shape
+    n = 0
+    for v in range(h):
+        for u in range(w):
+            z = depth[v, u]
+            if m[v, u] and np.isfinite(z) and z > 0 and lo <= z <= hi:
+                n += 1
+    pts = np.empty((n, 3))
+    px = np.empty((n, 2), np.int64)
+    k = 0
+    for v in range(h):
+        for u in range(w):
+            z = depth[v, u]
+            if m[v, u] and np.isfinite(z) and z > 0 and lo <= z <= hi:
+                pts[k, 0], pts[k, 1], pts[k, 2] = (u - cx) / fx * z, (v - cy) / fy * z, z
+                px[k, 0], px[k, 1] = u, v
+                k += 1
+    return pts, px

@@ -180,32 +180,71 @@ def _distance_from_depth(
     """Centre distance D (m), its standard error (m) and the pixel count, from interior depth, for
     a sphere whose cone has half-angle ``atan(tan_alpha)`` (default: the outline's half-width
     across the stem, which for a fruit hanging stem up is also its depth-wise half-extent)."""
-    v, u = np.nonzero(mask)
-    z = depth_m[v, u].astype(float)
-    ok = np.isfinite(z) & (z > 0)
-    if np.count_nonzero(ok) < 3:
-        return None
-    u, v, z = u[ok], v[ok], z[ok]
-    rays = np.column_stack(
-        [(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones(len(u))]
-    )
-    norms = np.linalg.norm(rays, axis=1)
-    dist = z * norms  # along each ray
-    rays /= norms[:, None]
-    cos_t = np.clip(rays @ sil.axis, -1.0, 1.0)
-    sin_t = np.sqrt(1.0 - cos_t**2)
     t_a = float(sil.tan_axes[0]) if tan_alpha is None else float(tan_alpha)
     sin_a = t_a / math.sqrt(1.0 + t_a**2)
-    core = sin_t < core_fraction * sin_a
-    if np.count_nonzero(core) < 3:
-        core = sin_t < 0.9 * sin_a
-        if np.count_nonzero(core) < 3:
-            return None
-    denom = cos_t[core] - np.sqrt(sin_a**2 - sin_t[core] ** 2)
-    d_est = dist[core] / denom
+    d_est = _centre_distances(
+        np.ascontiguousarray(mask),
+        np.ascontiguousarray(depth_m, dtype=np.float64),
+        intrinsics.fx,
+        intrinsics.fy,
+        intrinsics.cx,
+        intrinsics.cy,
+        np.asarray(sil.axis, dtype=np.float64),
+        sin_a,
+        core_fraction,
+    )
+    if len(d_est) < 3:
+        return None
     med = float(median(d_est))
     mad = float(median(np.abs(d_est - med))) * 1.4826
-    return med, mad * math.sqrt(math.pi / 2) / math.sqrt(len(d_est)), np.count_nonzero(core)
+    return med, mad * math.sqrt(math.pi / 2) / math.sqrt(len(d_est)), len(d_est)
+
+
+@njit
+def _centre_distances(mask, depth, fx, fy, cx, cy, axis, sin_a, core_fraction):
+    """The centre distance (m) each interior pixel's depth gives for a sphere whose tangent cone
+    has axis ``axis`` (3,) and half-angle ``asin(sin_a)``: along the pixel's ray, at angle
+    ``t`` off the axis, the front surface lies at ``D (cos t - sqrt(sin_a^2 - sin^2 t))``.
+    The core pixels are those with ``sin t`` under ``core_fraction`` of ``sin_a`` (under 0.9 of
+    it when fewer than three are); an empty array when fewer than three pixels have depth or
+    lie in either core."""
+    h, w = mask.shape
+    n = 0
+    for v in range(h):
+        for u in range(w):
+            z = depth[v, u]
+            if mask[v, u] and np.isfinite(z) and z > 0:
+                n += 1
+    dist = np.empty(n)
+    sin_t = np.empty(n)
+    cos_t = np.empty(n)
+    k = 0
+    for v in range(h):
+        for u in range(w):
+            z = depth[v, u]
+            if not (mask[v, u] and np.isfinite(z) and z > 0):
+                continue
+            x, y = (u - cx) / fx, (v - cy) / fy
+            norm = math.sqrt(x * x + y * y + 1.0)
+            dist[k] = z * norm  # along the ray
+            c = (x * axis[0] + y * axis[1] + axis[2]) / norm
+            c = min(max(c, -1.0), 1.0)
+            cos_t[k], sin_t[k] = c, math.sqrt(1.0 - c * c)
+            k += 1
+    if n < 3:
+        return np.empty(0)
+    for frac in (core_fraction, 0.9):
+        core = sin_t < frac * sin_a
+        m = np.count_nonzero(core)
+        if m >= 3:
+            out = np.empty(m)
+            j = 0
+            for i in range(n):
+                if core[i]:
+                    out[j] = dist[i] / (cos_t[i] - math.sqrt(sin_a * sin_a - sin_t[i] ** 2))
+                    j += 1
+            return out
+    return np.empty(0)
 
 
 def _depth_gap(points: np.ndarray, center: np.ndarray, radius: float) -> float:

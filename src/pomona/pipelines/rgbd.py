@@ -310,7 +310,8 @@ def process_frame(
         score = float(inst.score * (0.5 + 0.5 * est.confidence))
         full = np.zeros((h, w), bool)
         _view(full, win)[:] = m
-        box = Instance.from_mask(m, score).box_xyxy + np.array([win[2], win[0], win[2], win[0]])
+        y0, y1, x0, x1 = _window(m, 0)  # the mask's tight box in its window
+        box = np.array([x0 + win[2], y0 + win[0], x1 + win[2], y1 + win[0]], dtype=np.float64)
         fruits.append(FruitDetection(full, box, score, inst.label, est, pts))
     fruits = _dedupe(fruits, cfg.duplicate_fraction)
     shrunk = shrink_to_population(
