@@ -67,7 +67,7 @@ def grow_masks(
             camera-frame metres.
         depth: (H, W) metres, registered to the image; intrinsics: of the full image.
         occupied: (H, W) bool pixels of other fruits, which no candidate grows into.
-        chroma: (H, W, 2) float a*, b* (CIE L*a*b*) of the image (:func:`ab_channels`), to grow
+        chroma: (H, W, 2) a*, b* (CIE L*a*b*) of the image (:func:`ab_channels`), to grow
             into pieces that do not touch the mask, too.
 
     Returns:
@@ -225,10 +225,11 @@ def _looks_like(lab, n, ab, full, rest):
 
 
 def ab_channels(color: np.ndarray) -> np.ndarray:
-    """(H, W, 2) float32 a*, b* (CIE L*a*b*, OpenCV's 8-bit scale) of an (H, W, 3) uint8 RGB
-    image."""
+    """(H, W, 2) uint8 a*, b* (CIE L*a*b*, OpenCV's 8-bit scale) of an (H, W, 3) uint8 RGB
+    image: a view of its L*a*b* conversion (a float copy of a whole frame costs as much as the
+    conversion; the users average the values in float)."""
     lab = cv2.cvtColor(np.ascontiguousarray(color, dtype=np.uint8), cv2.COLOR_RGB2Lab)
-    return lab[..., 1:].astype(np.float32)
+    return lab[..., 1:]
 
 
 def _rough_sphere(pts: np.ndarray, params, rng: np.random.Generator):

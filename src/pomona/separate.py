@@ -282,6 +282,7 @@ def _colour_spheres(p: np.ndarray, ab: np.ndarray, params, rng: np.random.Genera
     The points' (a*, b*) split in two by 2-means; each colour's points are fitted with a sphere
     of their own, and the two are two fruits only if their centres lie as far apart as two
     fruits side by side: the two colours of one bicoloured fruit lie on one sphere."""
+    ab = np.asarray(ab, dtype=np.float64)
     axis = ab - ab.mean(axis=0)
     _u, _s, vt = np.linalg.svd(axis, full_matrices=False)
     t = axis @ vt[0]
