@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import numpy as np
 
@@ -122,11 +123,17 @@ class SizingConfig:
     def ransac(self, **overrides) -> RansacParams:
         """RANSAC parameters of a fruit's sphere: this config's inlier distance and size prior,
         with ``overrides`` (other :class:`pomona.fit.RansacParams` fields)."""
-        return RansacParams(
-            max_distance=self.ransac_max_distance,
-            radius_bounds=self.prior.radius_bounds,
-            **overrides,
-        )
+        return _ransac_params(self, tuple(sorted(overrides.items())))
+
+
+@lru_cache(maxsize=64)
+def _ransac_params(cfg: SizingConfig, overrides: tuple) -> RansacParams:
+    """:meth:`SizingConfig.ransac`, made once per config and overrides (both are frozen)."""
+    return RansacParams(
+        max_distance=cfg.ransac_max_distance,
+        radius_bounds=cfg.prior.radius_bounds,
+        **dict(overrides),
+    )
 
 
 @dataclass(frozen=True)

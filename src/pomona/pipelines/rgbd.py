@@ -17,6 +17,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -153,8 +154,10 @@ def _view_or_none(a: np.ndarray | None, win: tuple[int, int, int, int]) -> np.nd
     return None if a is None else _view(a, win)
 
 
+@lru_cache(maxsize=256)
 def _camera(intrinsics: CameraIntrinsics, win: tuple[int, int, int, int]) -> CameraIntrinsics:
-    """The camera of window ``win`` (y0, y1, x0, x1) of the image."""
+    """The camera of window ``win`` (y0, y1, x0, x1) of the image (made once: both are frozen,
+    and every fruit asks for its window's several times)."""
     return intrinsics.crop(win[2], win[0], win[3] - win[2], win[1] - win[0])
 
 
