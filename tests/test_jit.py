@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pomona._jit import median, percentiles, solve_small
+from pomona._jit import lateral_extent, median, percentiles, solve_small
 
 
 @pytest.mark.parametrize("k", [3, 4, 5])
@@ -52,3 +52,10 @@ def test_median_and_percentiles_are_numpys(n):
     ):
         assert median(x) == np.median(x)
         assert np.array_equal(percentiles(x, q), np.percentile(x, q))
+
+
+def test_lateral_extent():
+    rng = np.random.default_rng(3)
+    p = rng.normal(size=(50, 3)) * [0.02, 0.05, 1.0]
+    assert lateral_extent(p) == max(np.ptp(p[:, 0]), np.ptp(p[:, 1]))
+    assert lateral_extent(p[:1]) == 0.0

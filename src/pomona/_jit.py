@@ -14,7 +14,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["median", "njit", "percentiles", "solve_small"]
+__all__ = ["lateral_extent", "median", "njit", "percentiles", "solve_small"]
 
 
 def njit(fn):
@@ -71,16 +71,28 @@ def median(x):
 @njit
 def percentiles(x, q):
     """``np.percentile(x, q)`` (linear interpolation, NumPy's default) of a non-empty 1-D float
-    array for (K,) percentages ``q``, computed as NumPy does (the same numbers)."""
-    s = np.sort(x)
-    n = len(s)
+    array for (K,) percentages ``q``, computed as NumPy does (the same numbers): the two order
+    statistics around each rank by partial sorts, O(N) each."""
+    n = len(x)
     out = np.empty(len(q))
     for k in range(len(q)):
         idx = (q[k] / 100.0) * (n - 1)
         lo = min(max(int(np.floor(idx)), 0), n - 1)
-        hi = min(lo + 1, n - 1)
+        part = np.partition(x, lo)
+        a = part[lo]
+        b = part[lo + 1 :].min() if lo + 1 < n else a
         t = idx - lo
-        a, b = s[lo], s[hi]
         # NumPy's _lerp: from the nearer end, so that t = 1 gives b exactly.
         out[k] = a + (b - a) * t if t < 0.5 else b - (b - a) * (1.0 - t)
     return out
+
+
+@njit
+def lateral_extent(p):
+    """The larger of the x and y extents (max - min) of (N, 3) points, N >= 1."""
+    x0 = x1 = p[0, 0]
+    y0 = y1 = p[0, 1]
+    for i in range(1, p.shape[0]):
+        x0, x1 = min(x0, p[i, 0]), max(x1, p[i, 0])
+        y0, y1 = min(y0, p[i, 1]), max(y1, p[i, 1])
+    return max(x1 - x0, y1 - y0)

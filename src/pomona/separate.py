@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy import ndimage
 
-from pomona._jit import median, percentiles
+from pomona._jit import lateral_extent, median, percentiles
 from pomona.camera import CameraIntrinsics
 from pomona.cluster import manifold_optics
 from pomona.errors import PomonaError
@@ -263,8 +263,7 @@ def join_parts(
             if abs(float(median(points_cam[h, 2])) - zg) > cfg.join_depth:
                 continue
             u = np.concatenate([h, g])
-            xy = points_cam[u, :2]
-            if float((xy.max(axis=0) - xy.min(axis=0)).max()) <= cfg.split_min_extent:
+            if lateral_extent(points_cam[u]) <= cfg.split_min_extent:
                 out[k] = np.sort(u)
                 break
         else:
@@ -334,8 +333,7 @@ def split_by_spheres(
     if len(group) < 60:
         return [group]
     p = points_cam[group]
-    lateral = p[:, :2].max(axis=0) - p[:, :2].min(axis=0)
-    if float(lateral.max()) <= cfg.split_min_extent:
+    if lateral_extent(p) <= cfg.split_min_extent:
         return [group]
     if len(p) > cfg.sizing.max_fit_points * 2:
         sub = rng.choice(len(p), cfg.sizing.max_fit_points * 2, replace=False)
