@@ -266,3 +266,19 @@ def test_a_fruit_seen_through_two_instances_keeps_the_better_measurement():
     assert one.score == 0.9
     assert np.array_equal(one.mask, merged.mask | good.mask)
     assert np.array_equal(one.box_xyxy, [0, 10, 25, 20])
+
+
+def test_instance_window_is_the_masks_box_whatever_the_given_box():
+    # The window of an instance is its mask's bounding box (plus the margin), found inside the
+    # segmenter's box when that holds the mask, and over the whole frame when it does not.
+    from pomona.pipelines.rgbd import _instance_window, _window
+
+    mask = np.zeros((60, 80), bool)
+    mask[10:20, 30:45] = True
+    tight = Instance.from_mask(mask, 0.9)
+    loose = Instance(mask, np.array([25.0, 5.0, 50.0, 30.0]), 0.9)  # a box around the mask
+    wrong = Instance(mask, np.array([0.0, 0.0, 20.0, 15.0]), 0.9)  # a box that misses it
+    for inst in (tight, loose, wrong):
+        for margin in (0, 4, 40):
+            assert _instance_window(inst, margin) == _window(mask, margin)
+    assert _window(mask, 4) == (6, 24, 26, 49)

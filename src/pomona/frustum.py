@@ -20,6 +20,7 @@ centre ray still defined, so a pipeline can skip the instance.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -44,8 +45,8 @@ def rotation_to_z(direction: np.ndarray) -> np.ndarray:
     The smallest such rotation (about ``d x z``); the identity for ``d = +z``.
     """
     d = np.asarray(direction, dtype=float).reshape(3)
-    nrm = np.linalg.norm(d)
-    if not (np.isfinite(nrm) and nrm > 0):
+    nrm = math.sqrt(float(d[0] ** 2 + d[1] ** 2 + d[2] ** 2))
+    if not (math.isfinite(nrm) and nrm > 0):
         raise InputError(f"rotation_to_z: direction must be a non-zero finite 3-vector, got {d}")
     return _rotation_to_z(d / nrm)
 
@@ -193,11 +194,9 @@ def frustum_points(
         cu, cv = 0.5 * (u0 + u1), 0.5 * (v0 + v1)
     else:
         cu, cv = u_sum / n_px, v_sum / n_px
-    ray = np.array(
-        [(cu - intrinsics.cx) / intrinsics.fx, (cv - intrinsics.cy) / intrinsics.fy, 1.0]
-    )
-    ray /= np.linalg.norm(ray)
-    rot = rotation_to_z(ray)
+    x, y = (cu - intrinsics.cx) / intrinsics.fx, (cv - intrinsics.cy) / intrinsics.fy
+    ray = np.array([x, y, 1.0]) / math.sqrt(x * x + y * y + 1.0)
+    rot = _rotation_to_z(ray)
 
     if dilate_px:
         import cv2

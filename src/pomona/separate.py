@@ -122,6 +122,10 @@ def drop_foreign(
 
     mask8 = np.ascontiguousarray(mask, dtype=bool).view(np.uint8)
     foreign = foreign & mask8
+    area = np.count_nonzero(mask8)
+    least = max(12, min_share * area)
+    if np.count_nonzero(foreign) < least:
+        return mask  # no region of them can be large enough to go
     # BBDT: the same components as the default algorithm, at a third of its cost here.
     n, lab, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(
         foreign, 8, cv2.CV_32S, cv2.CCL_BBDT
@@ -138,8 +142,7 @@ def drop_foreign(
         inner = ndimage.binary_erosion(mask, iterations=edge_px).view(np.uint8)
     reach = np.zeros(n, bool)
     reach[lab[inner.view(bool)]] = True  # label 0 (not foreign) is never dropped below
-    area = int(np.count_nonzero(mask))
-    drop = reach & (stats[:, cv2.CC_STAT_AREA] >= max(12, min_share * area))
+    drop = reach & (stats[:, cv2.CC_STAT_AREA] >= least)
     drop[0] = False
     if not drop.any():
         return mask

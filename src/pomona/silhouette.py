@@ -78,14 +78,6 @@ class SilhouetteFit:
         return float(min(1.0, self.mask_area_px / max(self.full_area_px, 1.0)))
 
 
-def _dist2(xy: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """(M,) distances of (M, 2) points from the point ``c`` (2,): ``np.linalg.norm(xy - c,
-    axis=1)``, bit for bit, without its temporaries."""
-    dx = xy[:, 0] - c[0]
-    dy = xy[:, 1] - c[1]
-    return np.sqrt(dx * dx + dy * dy)
-
-
 @njit
 def _normal_solve(a, b):
     """argmin |a x - b| for a tall (M, K) ``a``: the normal equations (cheap), or an SVD where
@@ -641,30 +633,14 @@ def fit_silhouette(
         nrm = normal[free]
         pts = pts + snap_to_edges(pts, nrm, color)[:, None] * nrm
         bias = 0.0
-    rays = np.column_stack(
-        [
-            (pts[:, 0] - intrinsics.cx) / intrinsics.fx,
-            (pts[:, 1] - intrinsics.cy) / intrinsics.fy,
-            np.ones(len(pts)),
-        ]
-    )
-    rays /= np.sqrt(rays[:, 0] ** 2 + rays[:, 1] ** 2 + rays[:, 2] ** 2)[:, None]
-    v, u = np.nonzero(mask)
-    axis = np.array(
-        [
-            (u.mean() - intrinsics.cx) / intrinsics.fx,
-            (v.mean() - intrinsics.cy) / intrinsics.fy,
-            1.0,
-        ]
-    )
-    axis /= np.linalg.norm(axis)
+    k = intrinsics
+    rays, axis, mask_area = _rays_and_axis(pts, np.ascontiguousarray(mask), k.fx, k.fy, k.cx, k.cy)
     axis, rot, xy, use, c, r, r_std, c_std = _cone_iterations(
         rays, axis, f_px, min_free_px, inner_trim_px
     )
     xy_free = xy
     xy = xy[use]
     n_free = np.count_nonzero(use)
-    resid = _dist2(xy, c) - r
     # Remove the half-pixel inward bias of contour pixels (in tangent units: pixels / f).
     tan_r = r + bias
     tan_axes = np.array([tan_r, tan_r])
@@ -692,7 +668,7 @@ def fit_silhouette(
                 # limb points sits off it towards the arcs it keeps.
                 new = rot.T @ np.array([ec[0], ec[1], 1.0])
                 axis = new / np.linalg.norm(new)
-    center_px = intrinsics.project(axis[None])[0]
+    center_px = np.array(intrinsics.project_point(axis))
     # Area of the whole silhouette in pixels (cone cross-section at z=1, scaled by f^2; the
     # off-axis stretch of the image over the centre view is ~1/cos^3 of the axis angle).
     stretch = 1.0 / axis[2] ** 3
@@ -704,12 +680,44 @@ def fit_silhouette(
         center_px=center_px,
         free_fraction=float(frac),
         n_free=n_free,
-        rmse_px=float(np.sqrt(np.mean(resid**2)) * f_px),
+        rmse_px=_circle_rms(xy, c[0], c[1], r) * f_px,
         tan_radius_std=float(r_std),
         tan_center_std=float(c_std),
-        mask_area_px=np.count_nonzero(mask),
+        mask_area_px=mask_area,
         full_area_px=float(full_area),
     )
+
+
+@njit
+def _rays_and_axis(pts, mask, fx, fy, cx, cy):
+    """The unit rays (M, 3) of outline pixels ``pts`` (M, 2) (u, v), the unit ray through the
+    centroid of ``mask`` (H, W) bool, and the mask's pixel count."""
+    m = pts.shape[0]
+    rays = np.empty((m, 3))
+    for i in range(m):
+        x, y = (pts[i, 0] - cx) / fx, (pts[i, 1] - cy) / fy
+        n = math.sqrt(x * x + y * y + 1.0)
+        rays[i, 0], rays[i, 1], rays[i, 2] = x / n, y / n, 1.0 / n
+    su = sv = 0.0
+    count = 0
+    for v in range(mask.shape[0]):
+        for u in range(mask.shape[1]):
+            if mask[v, u]:
+                su += u
+                sv += v
+                count += 1
+    axis = np.array([(su / max(count, 1) - cx) / fx, (sv / max(count, 1) - cy) / fy, 1.0])
+    return rays, axis / math.sqrt(axis[0] ** 2 + axis[1] ** 2 + 1.0), count
+
+
+@njit
+def _circle_rms(xy, cx, cy, r):
+    """Root mean square distance of (M, 2) points from the circle (``cx``, ``cy``, ``r``)."""
+    s = 0.0
+    for i in range(xy.shape[0]):
+        d = math.sqrt((xy[i, 0] - cx) ** 2 + (xy[i, 1] - cy) ** 2) - r
+        s += d * d
+    return math.sqrt(s / max(xy.shape[0], 1))
 
 
 @njit

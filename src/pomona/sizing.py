@@ -268,6 +268,12 @@ def _depth_gap(points: np.ndarray, center: np.ndarray, radius: float) -> float:
     return float(median(rng_obs[hit] - (b[hit] - np.sqrt(disc[hit]))))
 
 
+def _column_medians(points: np.ndarray) -> np.ndarray:
+    """``np.median(points, axis=0)`` of (N, 3) points (the same numbers, a third the cost)."""
+    p = np.asarray(points, dtype=np.float64)
+    return np.array([median(p[:, k]) for k in range(3)])
+
+
 def _confidence(diameter_std: float, diameter: float) -> float:
     """``FruitEstimate.confidence``: exp(-relative standard error / 0.1), in (0, 1]."""
     return float(math.exp(-(diameter_std / diameter) / 0.1))
@@ -545,7 +551,7 @@ def measure_fruit_rgbd(
             # of what is seen, along its viewing ray (uncertain by about a radius laterally).
             # Nor can it size the sphere (centre and radius of a small cap move together): its
             # diameter is uncertain by about a radius too, so the frame's fruit sizes decide.
-            anchor = np.median(points, axis=0)
+            anchor = _column_medians(points)
             center = anchor + r * anchor / np.linalg.norm(anchor)
             c_se = np.full(3, r / math.sqrt(3))
             d_se = math.hypot(d_se, r)
@@ -608,7 +614,7 @@ def shrink_to_population(
             center = e.center * (d / e.diameter)
         elif points is not None and len(points[k]):
             # Scale the sphere about the middle of the seen surface, which stays on it.
-            anchor = np.median(np.asarray(points[k], float), axis=0)
+            anchor = _column_medians(points[k])
             center = anchor + (e.center - anchor) * (d / e.diameter)
         else:
             ray = e.center / max(float(np.linalg.norm(e.center)), 1e-9)

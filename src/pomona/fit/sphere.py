@@ -86,8 +86,8 @@ def as_points(points: np.ndarray, *, what: str = "points", min_points: int = 4) 
             f"{what}: a sphere needs at least {min_points} points, got {len(p)}; "
             "pass more points of the fruit's surface"
         )
-    bad = ~np.isfinite(p).all(axis=1)
-    if bad.any():
+    # A NaN or inf anywhere makes the sum one (so may an overflow: then each point is checked).
+    if not np.isfinite(p.sum()) and (bad := ~np.isfinite(p).all(axis=1)).any():
         raise InputError(
             f"{what}: {int(bad.sum())} of {len(p)} points have NaN or infinite coordinates; "
             "drop invalid depth pixels (e.g. points[np.isfinite(points).all(1)]) before fitting"

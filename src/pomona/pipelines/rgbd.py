@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -161,6 +160,26 @@ def _camera(intrinsics: CameraIntrinsics, win: tuple[int, int, int, int]) -> Cam
     return intrinsics.crop(win[2], win[0], win[3] - win[2], win[1] - win[0])
 
 
+def _instance_window(inst: Instance, margin: int) -> tuple[int, int, int, int]:
+    """:func:`_window` of an instance's mask, looked for inside its box first: where the box
+    (a pixel wider) holds all of the mask's pixels, as a segmenter's box mostly does, only the
+    box is scanned, not the whole frame."""
+    h, w = inst.mask.shape
+    x0, y0, x1, y1 = inst.box_xyxy
+    bx0, by0 = max(0, int(x0) - 1), max(0, int(y0) - 1)
+    bx1, by1 = min(w, int(np.ceil(x1)) + 1), min(h, int(np.ceil(y1)) + 1)
+    box = inst.mask[by0:by1, bx0:bx1]
+    if bx1 <= bx0 or by1 <= by0 or np.count_nonzero(box) != inst.area:
+        return _window(inst.mask, margin)
+    y, yy, x, xx = _window(box, 0)
+    return (
+        max(0, by0 + y - margin),
+        min(h, by0 + yy + margin),
+        max(0, bx0 + x - margin),
+        min(w, bx0 + xx + margin),
+    )
+
+
 def _window(mask: np.ndarray, margin: int) -> tuple[int, int, int, int]:
     """(y0, y1, x0, x1): the (H, W) bool mask's bounding box grown by ``margin`` pixels, clipped
     to the image."""
@@ -201,15 +220,15 @@ def _dedupe(fruits: list[FruitDetection], fraction: float) -> list[FruitDetectio
     one's estimate (the higher confidence: a mask that merged two fruits is sized poorly), both
     masks, the higher score."""
     kept: list[FruitDetection] = []
+    centres = np.empty((len(fruits), 3))  # of the kept ones, in order
+    radii = np.empty(len(fruits))
     for f in sorted(fruits, key=lambda f: -f.estimate.confidence):
-        dup = None
-        for i, k in enumerate(kept):
-            d = f.estimate.center - k.estimate.center
-            gap = math.sqrt(float(d @ d))  # np.linalg.norm(d), without its overhead
-            if gap < fraction * (f.estimate.radius + k.estimate.radius):
-                dup = i
-                break
+        n = len(kept)
+        gap = np.sqrt(((centres[:n] - f.estimate.center) ** 2).sum(axis=1))
+        near = np.flatnonzero(gap < fraction * (f.estimate.radius + radii[:n]))
+        dup = int(near[0]) if len(near) else None
         if dup is None:
+            centres[n], radii[n] = f.estimate.center, f.estimate.radius
             kept.append(f)
         else:
             k = kept[dup]
@@ -265,7 +284,7 @@ def process_frame(
     tried = []
     n_no_depth = 0
     for inst in instances:
-        win = _window(inst.mask, _WINDOW_MARGIN_PX)
+        win = _instance_window(inst, _WINDOW_MARGIN_PX)
         cam = _camera(intrinsics, win)
         mask = _view(inst.mask, win)
         t0 = time.perf_counter()

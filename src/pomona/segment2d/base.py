@@ -10,6 +10,7 @@ from __future__ import annotations
 import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -75,9 +76,9 @@ class Instance:
         box = np.array([cols[0], rows[0], cols[-1] + 1, rows[-1] + 1], dtype=np.float64)
         return cls(mask=mask, box_xyxy=box, score=score, label=label)
 
-    @property
+    @cached_property
     def area(self) -> int:
-        """Number of mask pixels."""
+        """Number of mask pixels (counted once)."""
         return np.count_nonzero(self.mask)
 
 
