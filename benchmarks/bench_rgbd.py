@@ -351,10 +351,12 @@ def main() -> None:
         t0 = time.perf_counter()
         sets = make_sets(root, args.quick, args.seed_offset)
         print(f"generated {len(sets)} sets in {time.perf_counter() - t0:.0f} s")
-        # Warm up imports and caches so that the first frame's time is not an outlier.
-        names = list(read_rgbd_sequence(sets[0][1]))
-        fr = names[0].load()
-        road.process_frame(fr.color, fr.depth_m, fr.intrinsics, config=config, rng=0)
+        # Warm up imports and the compiled code (numba loads each function from its disk cache
+        # on its first call, tens of ms in all) over a whole set, so that the first set's times
+        # are not those of the loading.
+        for i, ref in enumerate(read_rgbd_sequence(sets[0][1])):
+            fr = ref.load()
+            road.process_frame(fr.color, fr.depth_m, fr.intrinsics, config=config, rng=i)
 
         head = (
             f"{'set':<19} {'segmenter':<14} {'truths':>5} {'P':>6} {'R':>6} {'F1':>6} {'AP':>6} "
