@@ -254,7 +254,7 @@ def test_a_fruit_seen_through_two_instances_keeps_the_better_measurement():
         est = FruitEstimate(
             np.array([x, 0.0, 1.0]), diameter, std, np.full(3, std), 1.0, conf, "sphere", 50
         )
-        return FruitDetection(mask, np.zeros(4), score, "apple", est, np.zeros((50, 3)))
+        return FruitDetection.from_mask(mask, np.zeros(4), score, "apple", est, np.zeros((50, 3)))
 
     merged = det(0.0, 0.11, 0.012, 0.9, slice(0, 20))  # a blob of two fruits, loud std
     good = det(0.01, 0.075, 0.002, 0.6, slice(10, 25))

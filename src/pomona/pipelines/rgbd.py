@@ -16,7 +16,7 @@ import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -109,20 +109,53 @@ class FruitDetection:
     """One fruit found in one frame.
 
     Attributes:
-        mask: (H, W) bool pixels of the fruit (colour image).
-        box_xyxy: (4,) pixel box of ``mask`` (inclusive-exclusive).
+        window_mask: (h, w) bool pixels of the fruit in ``window`` of the colour image.
+        window: (y0, y1, x0, x1) pixels of the colour image that ``window_mask`` covers.
+        image_shape: (H, W) of the colour image.
+        box_xyxy: (4,) pixel box of the fruit's pixels (inclusive-exclusive), image pixels.
         score: detection score in [0, 1] (segmenter score times the sizing confidence).
         label: class name from the segmenter.
         estimate: the centre, diameter and their uncertainties.
         points: (N, 3) camera-frame points of the fruit, metres.
+
+    ``mask`` is the fruit's (H, W) bool mask of the whole image, made on first use (a robot
+    that wants the centres and sizes never pays for a frame-sized mask per fruit).
     """
 
-    mask: np.ndarray
+    window_mask: np.ndarray
+    window: tuple[int, int, int, int]
+    image_shape: tuple[int, int]
     box_xyxy: np.ndarray
     score: float
     label: str
     estimate: FruitEstimate
     points: np.ndarray
+
+    @classmethod
+    def from_mask(
+        cls,
+        mask: np.ndarray,
+        box_xyxy: np.ndarray,
+        score: float,
+        label: str,
+        estimate: FruitEstimate,
+        points: np.ndarray,
+    ) -> FruitDetection:
+        """A detection given its (H, W) mask of the whole image."""
+        h, w = np.shape(mask)
+        return cls(
+            np.asarray(mask, bool), (0, h, 0, w), (h, w), box_xyxy, score, label, estimate, points
+        )
+
+    @cached_property
+    def mask(self) -> np.ndarray:
+        """(H, W) bool pixels of the fruit in the colour image."""
+        y0, y1, x0, x1 = self.window
+        if (y0, x0) == (0, 0) and (y1, x1) == tuple(self.image_shape):
+            return self.window_mask
+        full = np.zeros(self.image_shape, bool)
+        full[y0:y1, x0:x1] = self.window_mask
+        return full
 
 
 @dataclass(frozen=True)
@@ -232,14 +265,26 @@ def _dedupe(fruits: list[FruitDetection], fraction: float) -> list[FruitDetectio
             kept.append(f)
         else:
             k = kept[dup]
-            union = k.mask | f.mask
+            (ay0, ay1, ax0, ax1), (by0, by1, bx0, bx1) = k.window, f.window
+            win = (min(ay0, by0), max(ay1, by1), min(ax0, bx0), max(ax1, bx1))
+            union = np.zeros((win[1] - win[0], win[3] - win[2]), bool)
+            for d in (k, f):
+                y0, y1, x0, x1 = d.window
+                union[y0 - win[0] : y1 - win[0], x0 - win[2] : x1 - win[2]] |= d.window_mask
             kept[dup] = dataclasses.replace(
                 k,
-                mask=union,
-                box_xyxy=Instance.from_mask(union, k.score).box_xyxy,
+                window_mask=union,
+                window=win,
+                box_xyxy=_box_in(union, win),
                 score=max(k.score, f.score),
             )
     return kept
+
+
+def _box_in(mask: np.ndarray, win: tuple[int, int, int, int]) -> np.ndarray:
+    """(4,) float box (x0, y0, x1, y1), image pixels, of a window's mask."""
+    y0, y1, x0, x1 = _window(mask, 0)
+    return np.array([x0 + win[2], y0 + win[0], x1 + win[2], y1 + win[0]], dtype=np.float64)
 
 
 def process_frame(
@@ -330,11 +375,9 @@ def process_frame(
         if est is None:
             continue
         score = float(inst.score * (0.5 + 0.5 * est.confidence))
-        full = np.zeros((h, w), bool)
-        _view(full, win)[:] = m
-        y0, y1, x0, x1 = _window(m, 0)  # the mask's tight box in its window
-        box = np.array([x0 + win[2], y0 + win[0], x1 + win[2], y1 + win[0]], dtype=np.float64)
-        fruits.append(FruitDetection(full, box, score, inst.label, est, pts))
+        fruits.append(
+            FruitDetection(m.copy(), win, (h, w), _box_in(m, win), score, inst.label, est, pts)
+        )
     fruits = _dedupe(fruits, cfg.duplicate_fraction)
     shrunk = shrink_to_population(
         [f.estimate for f in fruits], cfg.sizing, points=[f.points for f in fruits]
