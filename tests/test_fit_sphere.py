@@ -179,3 +179,14 @@ def test_lsq_property_random_spheres(r, noise, cap, seed):
     f = fit_sphere_lsq(p)
     assert abs(f.radius - r) < 1e-4 + 10 * noise * 0.05 / cap
     assert f.rmse <= max(2 * noise, 1e-9)
+
+
+def test_distances_are_numpys_norm_bit_for_bit():
+    # The fits use pomona.fit.sphere.distances in place of np.linalg.norm(p - c, axis=1)
+    # wherever a result must not move: the same numbers, without the (N, 3) temporary.
+    from pomona.fit.sphere import distances
+
+    rng = np.random.default_rng(0)
+    for n in (1, 5, 100, 1234):
+        p, c = rng.normal(size=(n, 3)), rng.normal(size=3)
+        assert np.array_equal(distances(p, c), np.linalg.norm(p - c, axis=1))

@@ -28,7 +28,14 @@ import numpy as np
 from pomona._rng import RngLike, as_rng
 from pomona.errors import FitError, InputError
 from pomona.fit.ransac import RansacParams, _final_refine, fit_sphere_ransac
-from pomona.fit.sphere import SphereFit, _check_not_flat, _geometric, _std_from_cov, as_points
+from pomona.fit.sphere import (
+    SphereFit,
+    _check_not_flat,
+    _geometric,
+    _std_from_cov,
+    as_points,
+    distances,
+)
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +58,7 @@ _MIN_PURITY = 0.4
 
 
 def _purity(p: np.ndarray, c: np.ndarray, r: float, inliers: np.ndarray, t: float) -> float:
-    inside = np.count_nonzero(np.linalg.norm(p - c, axis=1) < r + t)
+    inside = np.count_nonzero(distances(p, c) < r + t)
     return np.count_nonzero(inliers) / max(inside, 1)
 
 
@@ -61,14 +68,14 @@ def _refit(p: np.ndarray, mask: np.ndarray, c: np.ndarray, r: float, t: float) -
     if len(idx) < 5:
         return None
     c, r, _, cov = _geometric(p[idx], c, r)
-    res = np.abs(np.linalg.norm(p[idx] - c, axis=1) - r)
+    res = np.abs(distances(p[idx], c) - r)
     keep = idx[res < t]
     if len(keep) < 5:
         return None
     inl = np.zeros(len(p), bool)
     inl[keep] = True
     cstd, rstd = _std_from_cov(cov)
-    rmse = float(np.sqrt(np.mean((np.linalg.norm(p[keep] - c, axis=1) - r) ** 2)))
+    rmse = float(np.sqrt(np.mean((distances(p[keep], c) - r) ** 2)))
     return SphereFit(c, float(r), inl, rmse, cstd, rstd, len(p), "multi")
 
 
@@ -76,9 +83,7 @@ def _reassign(p: np.ndarray, spheres: list[SphereFit], t: float) -> list[SphereF
     """Give every point to its nearest sphere (within t) and re-fit each sphere on its points."""
     if not spheres:
         return []
-    res = np.stack(
-        [np.abs(np.linalg.norm(p - s.center, axis=1) - s.radius) for s in spheres], axis=1
-    )
+    res = np.stack([np.abs(distances(p, s.center) - s.radius) for s in spheres], axis=1)
     owner = np.argmin(res, axis=1)
     ok = res[np.arange(len(p)), owner] < t
     return [_refit(p, ok & (owner == k), s.center, s.radius, t) for k, s in enumerate(spheres)]
@@ -137,7 +142,7 @@ def detect_spheres(
             left &= ~inl  # a sphere through other fruits or clutter: drop its points, go on
             continue
         found.append(dataclasses.replace(s, inliers=inl, n_points=n, method="multi"))
-        left &= np.linalg.norm(p - s.center, axis=1) >= s.radius + 3.0 * t
+        left &= distances(p, s.center) >= s.radius + 3.0 * t
 
     # 2.-4. Reassign, merge near-duplicates, drop the weak, reassign again.
     spheres = [s for s in _reassign(p, found, t) if s is not None]
