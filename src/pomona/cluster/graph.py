@@ -186,7 +186,9 @@ def bounded_geodesics(
         raise InputError("graph has negative edge lengths")
     if min_samples is not None and min_samples < 1:
         raise InputError(f"min_samples must be >= 1, got {min_samples}")
-    g.sum_duplicates()  # canonical CSR: one entry per edge
+    if not g.has_canonical_format:  # one entry per edge (on a copy: the caller's stays)
+        g = g.copy()
+        g.sum_duplicates()
     indptr, indices, data, core = _bounded_dijkstra(
         np.asarray(g.indptr, np.int64),
         np.asarray(g.indices, np.int64),

@@ -30,6 +30,7 @@ from pomona._rng import RngLike, as_rng
 from pomona.errors import FitError, InputError
 from pomona.fit.sphere import (
     SphereFit,
+    _centred,
     _check_spread,
     _lm_sphere,
     _residuals_and_covariance,
@@ -334,37 +335,6 @@ def fit_sphere_ransac(
         n_points=n,
         method="ransac",
     )
-
-
-@njit
-def _centred(p):
-    """``(mean (3,), p - mean (N, 3), singular values (3,) of p - mean)`` of (N, 3) points.
-
-    The singular values come from the eigenvalues of the 3x3 scatter matrix (a fraction of the
-    cost of an SVD of the points), or from that SVD where the cloud is so flat (eigenvalue
-    ratio under 1e-10) that the squares could not resolve the flatness test."""
-    n = p.shape[0]
-    origin = np.zeros(3)
-    for i in range(n):
-        for d in range(3):
-            origin[d] += p[i, d]
-    origin /= n
-    q = np.empty_like(p)
-    s = np.zeros((3, 3))
-    for i in range(n):
-        a, b, c = p[i, 0] - origin[0], p[i, 1] - origin[1], p[i, 2] - origin[2]
-        q[i, 0], q[i, 1], q[i, 2] = a, b, c
-        s[0, 0] += a * a
-        s[0, 1] += a * b
-        s[0, 2] += a * c
-        s[1, 1] += b * b
-        s[1, 2] += b * c
-        s[2, 2] += c * c
-    s[1, 0], s[2, 0], s[2, 1] = s[0, 1], s[0, 2], s[1, 2]
-    ev = np.linalg.eigvalsh(s)  # ascending
-    if ev[0] > 1e-10 * ev[2]:
-        return origin, q, np.sqrt(ev[::-1])
-    return origin, q, np.linalg.svd(q, full_matrices=False)[1]
 
 
 @njit
