@@ -442,11 +442,17 @@ def main() -> None:
         res = road.process_frame(fr.color, fr.depth_m, fr.intrinsics, config=config, rng=0)
         peak = tracemalloc.get_traced_memory()[1] / 2**20
         tracemalloc.stop()
-        res = road.process_frame(fr.color, fr.depth_m, fr.intrinsics, config=config, rng=0)
+        # Its best of 3 runs (by the 3D stages' total), as for the steady figure above.
+        runs = [
+            road.process_frame(fr.color, fr.depth_m, fr.intrinsics, config=config, rng=0)
+            for _ in range(3)
+        ]
+        res = min(runs, key=lambda x: timing_row([x.timings])["3d"])
         r = timing_row([res.timings])
         print(
             f"{'Kinect v2 1920x1080, colour':<28} {r['segment']:8.1f} {r['frustum']:8.1f} "
-            f"{r['cluster']:8.1f} {r['fit']:8.1f} {r['3d']:8.1f}   ({len(res.fruits)} fruits)"
+            f"{r['cluster']:8.1f} {r['fit']:8.1f} {r['3d']:8.1f}   ({len(res.fruits)} fruits,"
+            " best of 3)"
         )
         print(f"peak traced memory, one 1920x1080 frame: {peak:.0f} MiB")
 
