@@ -192,3 +192,26 @@ def test_threshold_extraction_is_sklearns_rule(eps):
     assert adjusted_rand_score(relabelled, theirs) == 1.0
     sizes = np.bincount(relabelled[relabelled >= 0])
     assert np.all(np.diff(sizes) <= 0)
+
+
+def test_bounded_geodesics_are_scipys_bit_for_bit():
+    # The compiled bounded Dijkstra gives scipy's dijkstra(limit=...) distances exactly, with
+    # duplicate points (explicit zero-length edges), and the min_samples-th nearest as the core
+    # distance; on a k-NN and on a radius graph.
+    from pomona.cluster import bounded_geodesics
+
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(200, 3)) * 0.01
+    p = np.concatenate([p, p[:20]])
+    for g, limit in (
+        (neighbor_graph(p, n_neighbors=6, max_edge=0.02), 0.015),
+        (neighbor_graph(p, n_neighbors=None, graph_radius=0.006), 0.012),
+    ):
+        d, core = bounded_geodesics(g, limit, 8)
+        dense = dijkstra(g, directed=True, limit=limit)
+        within = dense <= limit
+        assert d.nnz == within.sum()
+        np.testing.assert_array_equal(d.toarray()[within], dense[within])
+        eighth = np.sort(np.where(within, dense, np.inf), axis=1)[:, 7]
+        np.testing.assert_array_equal(core, eighth)
+    assert (neighbor_graph(p, n_neighbors=6).data == 0).sum() == 40
