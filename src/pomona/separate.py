@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
 from scipy import ndimage
 
@@ -118,8 +119,6 @@ def drop_foreign(
     mask: np.ndarray, foreign: np.ndarray, *, edge_px: int = 3, min_share: float = 0.04
 ) -> np.ndarray:
     """:func:`trim_mask` given the pixels off the fruit as an (h, w) uint8 image (1 = off)."""
-    import cv2
-
     mask8 = np.ascontiguousarray(mask, dtype=bool).view(np.uint8)
     foreign = foreign & mask8
     area = np.count_nonzero(mask8)
@@ -174,8 +173,6 @@ def _fruit_clusters(points: np.ndarray, labels: np.ndarray, config: RGBDConfig) 
 
 def _solidity(mask: np.ndarray) -> float:
     """Mask area over the area of its convex hull, in (0, 1]."""
-    import cv2
-
     pts = cv2.findNonZero(mask.astype(np.uint8))
     hull = cv2.convexHull(pts)
     return float(np.count_nonzero(mask)) / max(
@@ -198,8 +195,8 @@ def should_cluster(
     z_lo, z_hi = percentiles(z, _LO_HI)
     if z_hi - z_lo > 0.35 * dmax:  # a second surface at fruit range, behind the first
         return True
-    v, u = np.nonzero(mask)
-    extent = max(u.max() - u.min(), v.max() - v.min()) + 1
+    _x, _y, bw, bh = cv2.boundingRect(np.ascontiguousarray(mask, dtype=bool).view(np.uint8))
+    extent = max(bw, bh)
     f_px = 0.5 * (intrinsics.fx + intrinsics.fy)
     extent_m = extent * z_lo / f_px
     if extent_m > 1.1 * dmax:  # wider than a fruit can be
