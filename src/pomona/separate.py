@@ -181,9 +181,14 @@ def _solidity(mask: np.ndarray) -> float:
 
 
 def should_cluster(
-    mask: np.ndarray, points: np.ndarray, intrinsics: CameraIntrinsics, cfg: RGBDConfig
+    mask: np.ndarray,
+    points: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    cfg: RGBDConfig,
+    near: np.ndarray | None = None,
 ) -> bool:
-    """Whether a frustum may hold more than one object at fruit range (``cfg.cluster``)."""
+    """Whether a frustum may hold more than one object at fruit range (``cfg.cluster``);
+    ``near``: :func:`near_points` of ``points`` if the caller has them."""
     if cfg.cluster in (False, "never"):
         return False
     if len(points) < 3 * cfg.optics_min_samples:
@@ -191,7 +196,7 @@ def should_cluster(
     if cfg.cluster is True or cfg.cluster == "always":
         return True
     dmax = cfg.sizing.prior.max_diameter
-    z = points[near_points(points, cfg), 2]
+    z = points[near_points(points, cfg) if near is None else near, 2]
     z_lo, z_hi = percentiles(z, _LO_HI)
     if z_hi - z_lo > 0.35 * dmax:  # a second surface at fruit range, behind the first
         return True
@@ -392,10 +397,11 @@ def separate_fruits(
         One ``(mask, indices)`` per fruit: its share of ``mask`` and the indices of its points in
         ``frustum``; the background seen past the mask's edge belongs to none.
     """
-    if should_cluster(mask, frustum.points, camera, cfg):
+    near = near_points(frustum.points, cfg)
+    if should_cluster(mask, frustum.points, camera, cfg, near):
         groups = cluster_frustum(frustum.points, frustum.points_cam, cfg, rng)
     else:
-        groups = [near_points(frustum.points, cfg)]
+        groups = [near]
     if cfg.sphere_split:
         ab = None if chroma is None else chroma[frustum.pixels[:, 1], frustum.pixels[:, 0]]
         groups = [
