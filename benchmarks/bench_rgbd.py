@@ -60,6 +60,7 @@ from pomona.io.rgbd import read_rgbd_sequence
 from pomona.pipelines import rgbd as road
 from pomona.segment2d import Instance
 from pomona.synth.dataset import RGBDDatasetSpec, write_rgbd_dataset
+from pomona.voxels import voxel_groups
 
 cv2.setNumThreads(1)
 
@@ -173,8 +174,7 @@ def _clustered_frustums(fr, instances, config) -> list[np.ndarray]:
         f = road.frustum_points(fr.depth_m, fr.intrinsics, inst.mask)
         if len(f.points) < 200:
             continue
-        keys = np.floor(f.points / config.cluster_voxel).astype(np.int64)
-        _, first = np.unique(keys, axis=0, return_index=True)
+        first, _inverse, _counts = voxel_groups(np.floor(f.points / config.cluster_voxel))
         out.append(f.points[np.sort(first)])
     return out
 

@@ -204,22 +204,24 @@ def _instance_window(inst: Instance, margin: int) -> tuple[int, int, int, int]:
     box = inst.mask[by0:by1, bx0:bx1]
     if bx1 <= bx0 or by1 <= by0 or np.count_nonzero(box) != inst.area:
         return _window(inst.mask, margin)
-    y, yy, x, xx = _window(box, 0)
-    return (
-        max(0, by0 + y - margin),
-        min(h, by0 + yy + margin),
-        max(0, bx0 + x - margin),
-        min(w, bx0 + xx + margin),
-    )
+    return _window(box, margin, offset=(by0, bx0), shape=(h, w))
 
 
-def _window(mask: np.ndarray, margin: int) -> tuple[int, int, int, int]:
-    """(y0, y1, x0, x1): the (H, W) bool mask's bounding box grown by ``margin`` pixels, clipped
-    to the image."""
+def _window(
+    mask: np.ndarray,
+    margin: int,
+    *,
+    offset: tuple[int, int] = (0, 0),
+    shape: tuple[int, int] | None = None,
+) -> tuple[int, int, int, int]:
+    """(y0, y1, x0, x1): the (h, w) bool mask's bounding box grown by ``margin`` pixels, clipped
+    to the image; for a mask that is the window of an image of ``shape`` at ``offset`` (row,
+    column), in that image's pixels."""
     import cv2
 
     x, y, bw, bh = cv2.boundingRect(np.ascontiguousarray(mask).view(np.uint8))
-    h, w = mask.shape
+    h, w = mask.shape if shape is None else shape
+    y, x = y + offset[0], x + offset[1]
     return max(0, y - margin), min(h, y + bh + margin), max(0, x - margin), min(w, x + bw + margin)
 
 
@@ -283,8 +285,8 @@ def _dedupe(fruits: list[FruitDetection], fraction: float) -> list[FruitDetectio
 
 def _box_in(mask: np.ndarray, win: tuple[int, int, int, int]) -> np.ndarray:
     """(4,) float box (x0, y0, x1, y1), image pixels, of a window's mask."""
-    y0, y1, x0, x1 = _window(mask, 0)
-    return np.array([x0 + win[2], y0 + win[0], x1 + win[2], y1 + win[0]], dtype=np.float64)
+    y0, y1, x0, x1 = _window(mask, 0, offset=(win[0], win[2]), shape=(win[1], win[3]))
+    return np.array([x0, y0, x1, y1], dtype=np.float64)
 
 
 def process_frame(
