@@ -168,7 +168,7 @@ def test_bad_recordings_are_clear_errors(tmp_path, capsys):
     assert main([*argv, "--intrinsics", "realsense_d435"]) == 2
     assert "holds its own intrinsics" in capsys.readouterr().err
     assert main(["rgbd", str(tmp_path / "r"), "--out", str(tmp_path / "r2"), "--every", "2"]) == 2
-    assert "for RealSense recordings" in capsys.readouterr().err
+    assert "for recordings" in capsys.readouterr().err
 
 
 def test_rgbd_on_a_recording_measures_the_fruits(tmp_path, capsys):

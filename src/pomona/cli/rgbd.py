@@ -15,7 +15,8 @@ def register(subparsers) -> None:
         description=(
             "Find, locate and size the fruits in colour + registered depth frames. Give a sequence "
             "folder (color/, depth/, intrinsics.json in Open3D's layout), a RealSense recording "
-            "(.bag/.db3; needs pip install 'pomona[realsense]') or one frame with --color, "
+            "(.bag/.db3; needs pip install 'pomona[realsense]'), an Azure Kinect recording "
+            "(k4arecorder's .mkv) or one frame with --color, "
             "--depth and --intrinsics. Writes OUT/fruits.json, OUT/fruits.csv, overlays, clouds "
             "and OUT/report.html; a rerun skips frames already done."
         ),
@@ -23,8 +24,10 @@ def register(subparsers) -> None:
     p.add_argument(
         "seq",
         nargs="?",
-        help="RGB-D sequence folder, or a RealSense recording (.bag/.db3: its frames are "
-        "extracted into OUT/recording/ first, depth aligned to colour by the SDK)",
+        help="RGB-D sequence folder, or a recording: RealSense (.bag/.db3: depth aligned to "
+        "colour by the SDK) or Azure Kinect (.mkv: colour undistorted, depth registered to it "
+        "with the device's calibration); a recording's frames are extracted into "
+        "OUT/recording/ first",
     )
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--color", help="one colour image (PNG/JPEG)")
@@ -86,11 +89,9 @@ def register(subparsers) -> None:
         "--every",
         type=int,
         default=1,
-        help="of a RealSense recording, every N-th frame (1: all)",
+        help="of a recording, every N-th frame (1: all)",
     )
-    p.add_argument(
-        "--max-frames", type=int, default=None, help="of a RealSense recording, at most N frames"
-    )
+    p.add_argument("--max-frames", type=int, default=None, help="of a recording, at most N frames")
     p.add_argument("--redo", action="store_true", help="process frames already done again")
     p.add_argument("--seed", type=int, default=0, help="seed of the random parts (0)")
     p.add_argument(
@@ -148,7 +149,7 @@ def frames_from_args(args: argparse.Namespace):
     """
     from pomona.camera import load_intrinsics_and_scale
     from pomona.errors import InputError
-    from pomona.io.realsense import is_recording
+    from pomona.io import azure, realsense
     from pomona.io.rgbd import (
         DEFAULT_DEPTH_SCALE,
         check_depth_scale,
@@ -163,15 +164,16 @@ def frames_from_args(args: argparse.Namespace):
         raise InputError(
             "give a sequence folder, or all of --color FILE --depth FILE --intrinsics FILE|PRESET"
         )
-    if args.seq and is_recording(args.seq):
-        if args.intrinsics or args.depth_scale is not None:
-            raise InputError(
-                "a RealSense recording holds its own intrinsics and depth units: drop "
-                "--intrinsics and --depth-scale"
-            )
-        return _extract(args), str(args.seq)
+    for reader in (realsense, azure):
+        if args.seq and reader.is_recording(args.seq):
+            if args.intrinsics or args.depth_scale is not None:
+                raise InputError(
+                    "a recording holds its own intrinsics and depth units: drop --intrinsics "
+                    "and --depth-scale"
+                )
+            return _extract(args, reader.extract_recording), str(args.seq)
     if args.every != 1 or args.max_frames is not None:
-        raise InputError("--every and --max-frames are for RealSense recordings (.bag/.db3)")
+        raise InputError("--every and --max-frames are for recordings (.bag/.db3/.mkv)")
     if args.depth_scale is not None:
         check_depth_scale(args.depth_scale, "--depth-scale")
     intr, file_scale = (
@@ -187,11 +189,11 @@ def frames_from_args(args: argparse.Namespace):
     return [frame], str(args.color)
 
 
-def _extract(args: argparse.Namespace) -> list:
-    """The frames of a RealSense recording, extracted into OUT/recording/ (resumable)."""
+def _extract(args: argparse.Namespace, extract_recording) -> list:
+    """The frames of a recording, extracted into OUT/recording/ (resumable) by
+    ``extract_recording`` (:mod:`pomona.io.realsense`'s or :mod:`pomona.io.azure`'s)."""
     from pathlib import Path
 
-    from pomona.io.realsense import extract_recording
     from pomona.io.rgbd import read_rgbd_sequence
 
     bar = None
@@ -202,7 +204,7 @@ def _extract(args: argparse.Namespace) -> list:
 
     def progress(done: int, total: int, _name: str) -> None:
         if bar is not None:
-            bar.total = total
+            bar.total = total or None  # 0: the recording does not say
             bar.update(done - bar.n)
 
     try:

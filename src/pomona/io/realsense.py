@@ -18,14 +18,18 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from pomona.camera import CameraIntrinsics
 from pomona.errors import InputError
-from pomona.io.rgbd import write_color_png, write_depth_png, write_intrinsics
+from pomona.io.rgbd import (
+    ExtractedRecording,
+    write_color_png,
+    write_depth_png,
+    write_intrinsics,
+)
 
 log = logging.getLogger(__name__)
 
@@ -43,20 +47,6 @@ def is_recording(path: str | Path) -> bool:
     """Whether ``path`` names a RealSense recording file (by its suffix; a folder is not one)."""
     p = Path(path)
     return p.suffix.lower() in RECORDING_SUFFIXES and not p.is_dir()
-
-
-@dataclass(frozen=True)
-class ExtractedRecording:
-    """What :func:`extract_recording` wrote: the sequence folder, its frame names (in order),
-    how many were written now and how many were already there, the colour camera and the
-    depth scale (units per metre)."""
-
-    root: Path
-    names: tuple[str, ...]
-    written: int
-    reused: int
-    intrinsics: CameraIntrinsics
-    depth_scale: float
 
 
 def _sdk():

@@ -390,6 +390,20 @@ def write_rgbd_frame(
     write_depth_png(root / "depth" / f"{name}.png", depth_m, depth_scale)
 
 
+@dataclass(frozen=True)
+class ExtractedRecording:
+    """What a recording's extraction (:mod:`pomona.io.realsense`, :mod:`pomona.io.azure`) wrote:
+    the sequence folder, its frame names (in order), how many were written now and how many
+    were already there, the colour camera and the depth scale (units per metre)."""
+
+    root: Path
+    names: tuple[str, ...]
+    written: int
+    reused: int
+    intrinsics: CameraIntrinsics
+    depth_scale: float
+
+
 def write_intrinsics(
     root: str | Path, intrinsics: CameraIntrinsics, depth_scale: float = DEFAULT_DEPTH_SCALE
 ) -> None:
