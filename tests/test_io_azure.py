@@ -176,3 +176,21 @@ def test_pomona_rgbd_on_a_recording_sizes_the_fruits(frame, recording, tmp_path,
     assert np.median(np.abs(errs)) < 3.0
     assert main(["rgbd", str(recording), "--out", str(out), "--intrinsics", "kinect_v2"]) != 0
     assert "drop --intrinsics" in capsys.readouterr().err
+
+
+def test_lens_projection_is_opencvs():
+    from pomona.io.azure import K4ACamera, _project
+
+    k = np.array([[504.0, 0, 321.5], [0, 504.0, 336.6], [0, 0, 1]])
+    dist = np.array([0.45, -0.05, -4e-5, 2e-5, 0.01, 0.78, 0.05, 0.002])
+    cam = K4ACamera(k, dist, 640, 576, 1.74, np.eye(3), np.zeros(3))
+    xy = np.random.default_rng(0).uniform(-1.2, 1.2, (500, 2))
+    ref = cv2.projectPoints(np.c_[xy, np.ones(500)], np.zeros(3), np.zeros(3), k, dist)[0][:, 0]
+    np.testing.assert_allclose(_project(xy, cam), ref, atol=1e-9)
+    # depth_rays inverts it wherever the lens model holds
+    rays = depth_rays(cam)
+    ok = np.isfinite(rays[..., 0])
+    assert ok.mean() > 0.9
+    u, v = np.meshgrid(np.arange(640.0), np.arange(576.0))
+    back = _project(rays[ok], cam)
+    np.testing.assert_allclose(back, np.c_[u[ok], v[ok]], atol=0.01)

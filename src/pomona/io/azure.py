@@ -192,16 +192,29 @@ def parse_calibration(
 # --- registration ----------------------------------------------------------------------------
 
 
+def _project(xy: np.ndarray, cam: K4ACamera) -> np.ndarray:
+    """(N, 2) pixels of (N, 2) normalised coordinates through ``cam``'s lens (OpenCV's rational
+    model, as ``cv2.projectPoints``; written out, it is several times faster on a million)."""
+    k1, k2, p1, p2, k3, k4, k5, k6 = cam.distortion
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    k = cam.matrix
+    return np.stack([k[0, 0] * xd + k[0, 2], k[1, 1] * yd + k[1, 2]], axis=1)
+
+
 def depth_rays(cam: K4ACamera) -> np.ndarray:
     """(H, W, 2) normalised image coordinates (x/z, y/z) of each depth pixel's ray; NaN where
     the lens model does not hold (beyond its metric radius, or where undistortion fails)."""
     u, v = np.meshgrid(np.arange(cam.width, dtype=float), np.arange(cam.height, dtype=float))
     px = np.stack([u.ravel(), v.ravel()], axis=1)[:, None, :]
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    # (20 iterations converge to 0.01 px within a strong wide-angle lens's image circle)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
     xy = cv2.undistortPoints(px, cam.matrix, cam.distortion, None, None, criteria=crit)[:, 0, :]
-    pts = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
-    back, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), cam.matrix, cam.distortion)
-    bad = (np.linalg.norm(back[:, 0, :] - px[:, 0, :], axis=1) > 0.01) | (
+    back = _project(xy, cam)
+    bad = (np.linalg.norm(back - px[:, 0, :], axis=1) > 0.01) | (
         np.sum(xy**2, axis=1) > cam.metric_radius**2
     )
     xy[bad] = np.nan
