@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-import azure_mkv as A
+import pomona.synth.k4a as A
 from pomona.cli.main import main
 from pomona.errors import InputError
 from pomona.io.azure import (

@@ -1,8 +1,9 @@
-"""Azure Kinect recordings for the tests: synthetic scenes seen by a made-up device (a depth camera
-and a colour camera with Brown-Conrady lenses, 32 mm apart), written as ``k4arecorder`` lays out
-its ``.mkv`` (Microsoft's record file format: COLOR and DEPTH tracks, ``b16g`` big-endian depth,
-``calibration.json`` attached, K4A tags). The Matroska is written with ``ebmlite``; OpenCV's
-FFmpeg opens it (a test checks), so it is a real Matroska file.
+"""Synthetic Azure Kinect recordings: scenes seen by a made-up device (a depth camera and a colour
+camera with Brown-Conrady lenses, 32 mm apart), written as ``k4arecorder`` lays out its ``.mkv``
+(Microsoft's record file format: COLOR and DEPTH tracks, ``b16g`` big-endian depth,
+``calibration.json`` attached, K4A tags), to test and benchmark :mod:`pomona.io.azure`. The
+Matroska is written with ``ebmlite``; OpenCV's FFmpeg opens it (a test checks), so it is a real
+Matroska file. The depth is ideal (no sensor noise): what is tested is the geometry.
 
 Truth: the same scene rendered by the colour camera as a pinhole (the undistorted colour image and
 its depth, which the extraction must reproduce)."""

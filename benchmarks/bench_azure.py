@@ -1,0 +1,134 @@
+"""Azure Kinect recordings in: time per frame of ``pomona.io.azure.extract_recording``.
+
+A synthetic recording (:mod:`pomona.synth.k4a`: NFOV unbinned depth 640x576, 720p MJPEG colour)
+of ``--frames`` captures is extracted; the table gives the one-off set-up (the depth rays, the
+colour undistortion maps) and the per-frame stages. The registration (depth drawn into the colour
+camera) is compared with the same computation written in NumPy in this process (every depth
+pixel projected at once, its footprint drawn by ``np.minimum.at`` over the offsets it covers):
+the same image, and the ratio of their times.
+
+    .venv/bin/python benchmarks/bench_azure.py [--frames 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+import pomona.synth.k4a as k4a
+from pomona.io import azure
+from pomona.synth.scene import SceneConfig, make_scene, rgbd_camera_poses
+
+
+def register_numpy(depth_mm, rays, spacing, rot, trans, cam):
+    """The registration of :func:`pomona.io.azure.register_depth`, vectorised in NumPy."""
+    z = depth_mm.astype(np.float64).ravel() * 1e-3
+    xy = rays.reshape(-1, 2)
+    ok = (z > 0) & np.isfinite(xy[:, 0])
+    p = np.c_[xy[ok] * z[ok, None], z[ok]]
+    q = p @ rot.T + trans
+    front = q[:, 2] > 0
+    q, zs, sp = q[front], z[ok][front], spacing.reshape(-1, 2)[ok][front]
+    u = cam.fx * q[:, 0] / q[:, 2] + cam.cx
+    v = cam.fy * q[:, 1] / q[:, 2] + cam.cy
+    hu = np.maximum(0.5 * cam.fx * sp[:, 0] * zs / q[:, 2] + 0.01, 0.5)
+    hv = np.maximum(0.5 * cam.fy * sp[:, 1] * zs / q[:, 2] + 0.01, 0.5)
+    out = np.full(cam.height * cam.width, np.inf)
+    reach = int(np.ceil(max(hu.max(), hv.max()))) + 1
+    for du in range(-reach, reach + 1):
+        for dv in range(-reach, reach + 1):
+            iu, iv = np.floor(u).astype(int) + du, np.floor(v).astype(int) + dv
+            keep = (
+                (np.abs(iu - u) <= hu)
+                & (np.abs(iv - v) <= hv)
+                & (iu >= 0)
+                & (iu < cam.width)
+                & (iv >= 0)
+                & (iv < cam.height)
+            )
+            np.minimum.at(out, iv[keep] * cam.width + iu[keep], q[keep, 2])
+    out[np.isinf(out)] = 0
+    return out.reshape(cam.height, cam.width).astype(np.float32)
+
+
+def best(f, repeats=3):
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        r = f()
+        times.append(time.perf_counter() - t0)
+    return min(times), r
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=10)
+    args = ap.parse_args()
+    cv2.setNumThreads(1)
+    scene = make_scene(SceneConfig(n_fruits=18, n_leaves=200), seed=3)
+    pose = rgbd_camera_poses(scene, 1, (1.0,), rng=1)[0]
+    cal = k4a.calibration_json()
+    frame = k4a.capture(scene, pose, cal)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "rec.mkv"
+        k4a.write_mkv(path, [frame] * args.frames, cal)
+        size = path.stat().st_size / 2**20
+        t_setup, (d_cam, c_cam) = best(
+            lambda: azure.parse_calibration(json.dumps(cal), k4a.DEPTH_SIZE, k4a.COLOR_SIZE)
+        )
+        t_rays, rays = best(lambda: azure.depth_rays(d_cam))
+        spacing = azure.ray_spacing(rays)
+        cam = c_cam.pinhole()
+        rot, trans = azure.depth_to_color(d_cam, c_cam)
+        t_maps, maps = best(
+            lambda: cv2.initUndistortRectifyMap(
+                c_cam.matrix,
+                c_cam.distortion,
+                None,
+                c_cam.matrix,
+                (cam.width, cam.height),
+                cv2.CV_16SC2,
+            )
+        )
+        jpg = cv2.imencode(".jpg", frame.color_raw[:, :, ::-1])[1].tobytes()
+        t_dec, rgb = best(lambda: cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR))
+        t_und, _ = best(lambda: cv2.remap(rgb, *maps, cv2.INTER_LINEAR))
+        azure.register_depth(frame.depth_raw, rays, rot, trans, cam, spacing)  # compile
+        t_reg, ours = best(
+            lambda: azure.register_depth(frame.depth_raw, rays, rot, trans, cam, spacing)
+        )
+        t_np, theirs = best(lambda: register_numpy(frame.depth_raw, rays, spacing, rot, trans, cam))
+        same = np.array_equal(ours > 0, theirs > 0) and np.allclose(ours, theirs, atol=1e-6)
+        t0 = time.perf_counter()
+        rec = azure.extract_recording(path, Path(tmp) / "seq")
+        t_all = time.perf_counter() - t0
+    print(
+        f"synthetic recording: {args.frames} captures, NFOV unbinned 640x576 depth, 720p MJPEG "
+        f"colour, {size:.1f} MiB"
+    )
+    print(f"{'stage':48s} {'ms':>8s}")
+    for name, t in (
+        ("set-up: calibration to the modes", t_setup),
+        ("set-up: depth rays (640x576, undistorted)", t_rays),
+        ("set-up: colour undistortion maps", t_maps),
+        ("per frame: JPEG decode 1280x720", t_dec),
+        ("per frame: colour undistortion (remap)", t_und),
+        ("per frame: depth registration (ours, compiled)", t_reg),
+        ("per frame: depth registration (NumPy baseline)", t_np),
+    ):
+        print(f"{name:48s} {t * 1000:8.1f}")
+    print(f"registration: NumPy / ours = {t_np / t_reg:.1f}x, same image: {same}")
+    print(
+        f"extract_recording end to end (PNG writing included): {t_all / len(rec.names) * 1000:.0f} "
+        f"ms a frame over {len(rec.names)} frames ({t_all:.1f} s with the set-up)"
+    )
+
+
+if __name__ == "__main__":
+    main()
