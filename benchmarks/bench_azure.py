@@ -22,12 +22,13 @@ import cv2
 import numpy as np
 
 import pomona.synth.k4a as k4a
+from pomona import registration
 from pomona.io import azure
 from pomona.synth.scene import SceneConfig, make_scene, rgbd_camera_poses
 
 
 def register_numpy(depth_mm, rays, spacing, rot, trans, cam):
-    """The registration of :func:`pomona.io.azure.register_depth`, vectorised in NumPy."""
+    """The registration of :func:`pomona.registration.register_depth`, vectorised in NumPy."""
     z = depth_mm.astype(np.float64).ravel() * 1e-3
     xy = rays.reshape(-1, 2)
     ok = (z > 0) & np.isfinite(xy[:, 0])
@@ -82,26 +83,17 @@ def main() -> None:
         t_setup, (d_cam, c_cam) = best(
             lambda: azure.parse_calibration(json.dumps(cal), k4a.DEPTH_SIZE, k4a.COLOR_SIZE)
         )
-        t_rays, rays = best(lambda: azure.depth_rays(d_cam))
-        spacing = azure.ray_spacing(rays)
+        t_rays, rays = best(lambda: registration.depth_rays(d_cam))
+        spacing = registration.ray_spacing(rays)
         cam = c_cam.pinhole()
-        rot, trans = azure.depth_to_color(d_cam, c_cam)
-        t_maps, maps = best(
-            lambda: cv2.initUndistortRectifyMap(
-                c_cam.matrix,
-                c_cam.distortion,
-                None,
-                c_cam.matrix,
-                (cam.width, cam.height),
-                cv2.CV_16SC2,
-            )
-        )
+        rot, trans = registration.depth_to_color(d_cam, c_cam)
+        t_maps, maps = best(lambda: registration.undistort_maps(c_cam))
         jpg = cv2.imencode(".jpg", frame.color_raw[:, :, ::-1])[1].tobytes()
         t_dec, rgb = best(lambda: cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR))
         t_und, _ = best(lambda: cv2.remap(rgb, *maps, cv2.INTER_LINEAR))
-        azure.register_depth(frame.depth_raw, rays, rot, trans, cam, spacing)  # compile
+        registration.register_depth(frame.depth_raw, rays, rot, trans, cam, spacing)  # compile
         t_reg, ours = best(
-            lambda: azure.register_depth(frame.depth_raw, rays, rot, trans, cam, spacing)
+            lambda: registration.register_depth(frame.depth_raw, rays, rot, trans, cam, spacing)
         )
         t_np, theirs = best(lambda: register_numpy(frame.depth_raw, rays, spacing, rot, trans, cam))
         same = np.array_equal(ours > 0, theirs > 0) and np.allclose(ours, theirs, atol=1e-6)

@@ -17,15 +17,11 @@ import pytest
 import pomona.synth.k4a as A
 from pomona.cli.main import main
 from pomona.errors import InputError
-from pomona.io.azure import (
-    depth_rays,
-    depth_to_color,
-    extract_recording,
-    parse_calibration,
-    register_depth,
-)
+from pomona.io.azure import extract_recording, parse_calibration
 from pomona.io.rgbd import read_rgbd_sequence
+from pomona.registration import LensCamera, _project, depth_rays, depth_to_color
 from pomona.synth.scene import SceneConfig, make_scene, rgbd_camera_poses
+from registration_checks import area8, check_registered
 
 CAL = A.calibration_json()
 
@@ -42,10 +38,6 @@ def recording(frame, tmp_path_factory):
     path = tmp_path_factory.mktemp("azure") / "rec.mkv"
     A.write_mkv(path, [frame, frame, frame], CAL)
     return path
-
-
-def _area8(x):
-    return cv2.resize(x.astype(np.float32), None, fx=1 / 8, fy=1 / 8, interpolation=cv2.INTER_AREA)
 
 
 def test_the_recording_is_matroska_ffmpeg_reads(recording):
@@ -97,25 +89,7 @@ def test_extraction_registers_depth_and_undistorts_colour(frame, recording, tmp_
     assert (rec.written, rec.reused, rec.depth_scale) == (3, 0, 1000.0)
     ref = next(iter(read_rgbd_sequence(tmp_path / "seq"))).load()
     assert ref.intrinsics == A.colour_camera(CAL)
-    d, t = ref.depth_m, frame.depth_true
-    # Where the depth camera sees (its field of view, less parallax shadows), depth lands ...
-    d_cam, c_cam = parse_calibration(json.dumps(CAL), A.DEPTH_SIZE, A.COLOR_SIZE)
-    rot, trans = depth_to_color(d_cam, c_cam)
-    flat = np.full((A.DEPTH_SIZE[1], A.DEPTH_SIZE[0]), 1500, np.uint16)
-    fov = register_depth(flat, depth_rays(d_cam), rot, trans, c_cam.pinhole()) > 0
-    fov = cv2.erode(fov.astype(np.uint8), np.ones((61, 61), np.uint8)).astype(bool)
-    seen = frame.seen & fov
-    assert seen.sum() > 0.4 * seen.size
-    assert np.count_nonzero(seen & (d > 0)) / np.count_nonzero(seen) > 0.98
-    # ... where the surface is (within a pixel's footprint at silhouettes).
-    err = np.abs(d - t)[seen & (d > 0)] * 1000
-    assert np.median(err) < 1.5
-    assert np.mean(err < 10) > 0.95
-    # The colour is the pinhole camera's: away from the borders (the raw image covers less),
-    # the undistorted image is the truth's to JPEG noise; the raw one is a few pixels off.
-    undist = np.abs(_area8(ref.color) - _area8(frame.color_true))[18:72, 32:128].mean()
-    raw = np.abs(_area8(frame.color_raw) - _area8(frame.color_true))[18:72, 32:128].mean()
-    assert undist < 0.6 < 2.0 < raw
+    check_registered(ref, frame, *parse_calibration(json.dumps(CAL), A.DEPTH_SIZE, A.COLOR_SIZE))
     # A rerun reuses the frames; every other one, at most one.
     again = extract_recording(recording, tmp_path / "seq", every=2, max_frames=1)
     assert again.names == ("frame_000000",) and (again.written, again.reused) == (0, 1)
@@ -131,7 +105,7 @@ def test_colour_formats_and_unpaired_frames(frame, tmp_path):
         assert rec.names == ("frame_000000", "frame_000001")
         img = next(iter(read_rgbd_sequence(tmp_path / fmt))).load().color
         ref = img if ref is None else ref
-        assert np.abs(_area8(img) - _area8(frame.color_true))[18:72, 32:128].mean() < 1.5
+        assert np.abs(area8(img) - area8(frame.color_true))[18:72, 32:128].mean() < 1.5
 
 
 def test_bad_recordings_are_clear_errors(frame, tmp_path):
@@ -179,11 +153,9 @@ def test_pomona_rgbd_on_a_recording_sizes_the_fruits(frame, recording, tmp_path,
 
 
 def test_lens_projection_is_opencvs():
-    from pomona.io.azure import K4ACamera, _project
-
     k = np.array([[504.0, 0, 321.5], [0, 504.0, 336.6], [0, 0, 1]])
     dist = np.array([0.45, -0.05, -4e-5, 2e-5, 0.01, 0.78, 0.05, 0.002])
-    cam = K4ACamera(k, dist, 640, 576, 1.74, np.eye(3), np.zeros(3))
+    cam = LensCamera(k, dist, 640, 576, 1.74, np.eye(3), np.zeros(3))
     xy = np.random.default_rng(0).uniform(-1.2, 1.2, (500, 2))
     ref = cv2.projectPoints(np.c_[xy, np.ones(500)], np.zeros(3), np.zeros(3), k, dist)[0][:, 0]
     np.testing.assert_allclose(_project(xy, cam), ref, atol=1e-9)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 from pomona.camera import PRESETS
@@ -86,6 +87,13 @@ def register(subparsers) -> None:
         "--no-cluster", action="store_true", help="skip manifold OPTICS (same as --cluster never)"
     )
     p.add_argument(
+        "--rig",
+        default=None,
+        help="a rig calibration JSON (both cameras' matrices and OpenCV distortion, the depth "
+        "camera's pose; see pomona.io.rig): SEQ then holds raw colour and depth, each in its own "
+        "camera's geometry, registered into OUT/recording/ first",
+    )
+    p.add_argument(
         "--every",
         type=int,
         default=1,
@@ -164,6 +172,22 @@ def frames_from_args(args: argparse.Namespace):
         raise InputError(
             "give a sequence folder, or all of --color FILE --depth FILE --intrinsics FILE|PRESET"
         )
+    if args.rig:
+        if not args.seq or args.intrinsics or args.every != 1 or args.max_frames is not None:
+            raise InputError(
+                "--rig registers a folder of raw frames (SEQ/color, SEQ/depth): give SEQ, and "
+                "no --intrinsics, --every or --max-frames"
+            )
+        from pomona.io.rig import read_rig, register_folder
+
+        rig = read_rig(args.rig)
+        if args.depth_scale is not None:
+            rig = dataclasses.replace(rig, depth_scale=check_depth_scale(args.depth_scale))
+
+        def register(path, out, *, every, max_frames, progress):
+            return register_folder(path, rig, out, progress=progress)
+
+        return _extract(args, register), str(args.seq)
     for reader in (realsense, azure):
         if args.seq and reader.is_recording(args.seq):
             if args.intrinsics or args.depth_scale is not None:

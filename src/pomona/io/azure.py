@@ -36,24 +36,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pomona._jit import njit
-from pomona.camera import CameraIntrinsics
 from pomona.errors import InputError
 from pomona.io.rgbd import ExtractedRecording, write_color_png, write_depth_png, write_intrinsics
+from pomona.registration import (
+    LensCamera,
+    depth_rays,
+    depth_to_color,
+    ray_spacing,
+    register_depth,
+)
 
 log = logging.getLogger(__name__)
 
-__all__ = [
-    "AZURE_SUFFIX",
-    "K4ACamera",
-    "depth_rays",
-    "depth_to_color",
-    "extract_recording",
-    "is_recording",
-    "parse_calibration",
-    "ray_spacing",
-    "register_depth",
-]
+__all__ = ["AZURE_SUFFIX", "extract_recording", "is_recording", "parse_calibration"]
 
 AZURE_SUFFIX = ".mkv"
 DEPTH_SCALE = 1000.0  # the depth track's millimetres
@@ -86,40 +81,6 @@ def is_recording(path: str | Path) -> bool:
 # --- calibration -----------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class K4ACamera:
-    """One camera of the device in one recorded mode.
-
-    Attributes:
-        matrix: (3, 3) pinhole matrix, pixels (pixel centres at integer coordinates).
-        distortion: (8,) OpenCV's rational model ``k1, k2, p1, p2, k3, k4, k5, k6``.
-        width, height: image size, pixels.
-        metric_radius: the lens model holds for normalised radii up to this.
-        rotation, translation: (3, 3) and (3,) metres, the device frame to this camera's
-            (``x_cam = R x + t``, as the calibration stores it).
-    """
-
-    matrix: np.ndarray
-    distortion: np.ndarray
-    width: int
-    height: int
-    metric_radius: float
-    rotation: np.ndarray
-    translation: np.ndarray
-
-    def pinhole(self) -> CameraIntrinsics:
-        """The pinhole camera of this camera's undistorted image."""
-        k = self.matrix
-        return CameraIntrinsics(
-            width=self.width,
-            height=self.height,
-            fx=float(k[0, 0]),
-            fy=float(k[1, 1]),
-            cx=float(k[0, 2]),
-            cy=float(k[1, 2]),
-        )
-
-
 def _camera_entry(cal: dict, which: str) -> dict:
     try:
         cams = cal["CalibrationInformation"]["Cameras"]
@@ -128,7 +89,7 @@ def _camera_entry(cal: dict, which: str) -> dict:
         raise InputError(f"calibration.json holds no {which} camera ({exc!r})") from exc
 
 
-def _mode_camera(entry: dict, size: tuple[int, int], which: str) -> K4ACamera:
+def _mode_camera(entry: dict, size: tuple[int, int], which: str) -> LensCamera:
     """``entry`` (one camera of calibration.json) in the mode whose images are ``size`` (w, h)."""
     try:
         intr = entry["Intrinsics"]
@@ -162,7 +123,7 @@ def _mode_camera(entry: dict, size: tuple[int, int], which: str) -> K4ACamera:
     if not (fx > 0 and fy > 0 and all(map(math.isfinite, (cx, cy, fx, fy)))):
         raise InputError(f"calibration.json: the {which} camera's intrinsics make no sense")
     matrix = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    return K4ACamera(
+    return LensCamera(
         matrix=matrix,
         distortion=np.array([k1, k2, p1, p2, k3, k4, k5, k6]),
         width=size[0],
@@ -176,7 +137,7 @@ def _mode_camera(entry: dict, size: tuple[int, int], which: str) -> K4ACamera:
 
 def parse_calibration(
     text: str | bytes, depth_size: tuple[int, int], color_size: tuple[int, int]
-) -> tuple[K4ACamera, K4ACamera]:
+) -> tuple[LensCamera, LensCamera]:
     """(depth, colour) cameras of a recording's ``calibration.json`` in the recorded modes
     (image sizes ``(width, height)``). Raises :class:`InputError` for a file that is not one."""
     try:
@@ -187,124 +148,6 @@ def parse_calibration(
         _mode_camera(_camera_entry(cal, "depth"), depth_size, "depth"),
         _mode_camera(_camera_entry(cal, "color"), color_size, "color"),
     )
-
-
-# --- registration ----------------------------------------------------------------------------
-
-
-def _project(xy: np.ndarray, cam: K4ACamera) -> np.ndarray:
-    """(N, 2) pixels of (N, 2) normalised coordinates through ``cam``'s lens (OpenCV's rational
-    model, as ``cv2.projectPoints``; written out, it is several times faster on a million)."""
-    k1, k2, p1, p2, k3, k4, k5, k6 = cam.distortion
-    x, y = xy[:, 0], xy[:, 1]
-    r2 = x * x + y * y
-    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    k = cam.matrix
-    return np.stack([k[0, 0] * xd + k[0, 2], k[1, 1] * yd + k[1, 2]], axis=1)
-
-
-def depth_rays(cam: K4ACamera) -> np.ndarray:
-    """(H, W, 2) normalised image coordinates (x/z, y/z) of each depth pixel's ray; NaN where
-    the lens model does not hold (beyond its metric radius, or where undistortion fails)."""
-    u, v = np.meshgrid(np.arange(cam.width, dtype=float), np.arange(cam.height, dtype=float))
-    px = np.stack([u.ravel(), v.ravel()], axis=1)[:, None, :]
-    # (20 iterations converge to 0.01 px within a strong wide-angle lens's image circle)
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
-    xy = cv2.undistortPoints(px, cam.matrix, cam.distortion, None, None, criteria=crit)[:, 0, :]
-    back = _project(xy, cam)
-    bad = (np.linalg.norm(back - px[:, 0, :], axis=1) > 0.01) | (
-        np.sum(xy**2, axis=1) > cam.metric_radius**2
-    )
-    xy[bad] = np.nan
-    return xy.reshape(cam.height, cam.width, 2)
-
-
-def depth_to_color(depth_cam: K4ACamera, color_cam: K4ACamera) -> tuple[np.ndarray, np.ndarray]:
-    """(R (3, 3), t (3,) metres) taking depth-camera points to colour-camera points."""
-    r = color_cam.rotation @ depth_cam.rotation.T
-    return r, color_cam.translation - r @ depth_cam.translation
-
-
-def ray_spacing(rays: np.ndarray) -> np.ndarray:
-    """(H, W, 2) the spacing of neighbouring depth pixels' rays across and down the image
-    (normalised units): what each pixel covers, which the lens's distortion makes vary."""
-    sx = np.abs(np.gradient(rays[..., 0], axis=1))
-    sy = np.abs(np.gradient(rays[..., 1], axis=0))
-    return np.nan_to_num(np.stack([sx, sy], axis=-1), nan=0.0)
-
-
-def register_depth(
-    depth_mm: np.ndarray,
-    rays: np.ndarray,
-    rotation: np.ndarray,
-    translation: np.ndarray,
-    color: CameraIntrinsics,
-    spacing: np.ndarray | None = None,
-) -> np.ndarray:
-    """A depth image in the depth camera's geometry drawn into the (undistorted) colour camera.
-
-    Args:
-        depth_mm: (Hd, Wd) uint16 millimetres, 0 missing.
-        rays: (Hd, Wd, 2) from :func:`depth_rays`.
-        rotation, translation: depth camera to colour camera (:func:`depth_to_color`).
-        color: the colour camera (a pinhole: the undistorted image's).
-        spacing: :func:`ray_spacing` of ``rays`` (computed here if not given).
-
-    Returns:
-        (H, W) float32 metres along the colour camera's axis, 0 where no depth lands.
-    """
-    d = np.asarray(depth_mm)
-    if d.shape != rays.shape[:2]:
-        raise InputError(f"depth frame {d.shape} does not match its calibration {rays.shape[:2]}")
-    if spacing is None:
-        spacing = ray_spacing(rays)
-    return _splat(
-        np.ascontiguousarray(d, dtype=np.uint16),
-        np.ascontiguousarray(rays, dtype=np.float64),
-        np.ascontiguousarray(spacing, dtype=np.float64),
-        np.ascontiguousarray(rotation, dtype=np.float64),
-        np.ascontiguousarray(translation, dtype=np.float64),
-        color.fx,
-        color.fy,
-        color.cx,
-        color.cy,
-        color.width,
-        color.height,
-    )
-
-
-@njit
-def _splat(depth, rays, spacing, rot, t, fx, fy, cx, cy, width, height):
-    out = np.zeros((height, width), np.float32)
-    hd, wd = depth.shape
-    for i in range(hd):
-        for j in range(wd):
-            z = depth[i, j] * 0.001
-            x, y = rays[i, j, 0], rays[i, j, 1]
-            if z <= 0.0 or not (np.isfinite(x) and np.isfinite(y)):
-                continue
-            px, py = x * z, y * z
-            qx = rot[0, 0] * px + rot[0, 1] * py + rot[0, 2] * z + t[0]
-            qy = rot[1, 0] * px + rot[1, 1] * py + rot[1, 2] * z + t[1]
-            qz = rot[2, 0] * px + rot[2, 1] * py + rot[2, 2] * z + t[2]
-            if qz <= 0.0:
-                continue
-            u = fx * qx / qz + cx
-            v = fy * qy / qz + cy
-            # The colour pixels whose centres this depth pixel covers (at least the nearest):
-            # half its rays' spacing each way, at its distance in the colour camera.
-            hu = max(0.5 * fx * spacing[i, j, 0] * z / qz + 0.01, 0.5)
-            hv = max(0.5 * fy * spacing[i, j, 1] * z / qz + 0.01, 0.5)
-            u0, u1 = max(math.ceil(u - hu), 0), min(math.floor(u + hu), width - 1)
-            v0, v1 = max(math.ceil(v - hv), 0), min(math.floor(v + hv), height - 1)
-            for vv in range(v0, v1 + 1):
-                for uu in range(u0, u1 + 1):
-                    cur = out[vv, uu]
-                    if cur == 0.0 or qz < cur:
-                        out[vv, uu] = qz
-    return out
 
 
 # --- the container ---------------------------------------------------------------------------

@@ -19,7 +19,8 @@ import cv2
 import numpy as np
 
 from pomona.camera import CameraIntrinsics
-from pomona.io.azure import K4ACamera, parse_calibration
+from pomona.io.azure import parse_calibration
+from pomona.registration import LensCamera
 from pomona.synth.render import render
 from pomona.synth.truth import frame_truth
 
@@ -77,7 +78,7 @@ class Frame:
     truth: object  # pomona.synth.truth.FrameTruth of the colour camera's view
 
 
-def _distort_map(cam: K4ACamera, pinhole: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _distort_map(cam: LensCamera, pinhole: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Where each pixel of ``cam``'s raw (distorted) image lies in the image of the pinhole
     camera ``pinhole`` (3x3)."""
     u, v = np.meshgrid(
