@@ -241,3 +241,19 @@ def test_stereo_noise_does_not_pull_the_centre_off_the_outline():
         d, u = est.center - c, c / np.linalg.norm(c)
         errs.append(np.linalg.norm(d - (d @ u) * u))
     assert np.mean(errs) < 0.0004
+
+
+def test_an_outline_no_fruit_has_is_not_used():
+    """An outline half again as tall as wide (a mask run along a neighbour) is not a fruit's:
+    the sphere sizes the fruit instead; an apple's 0.8-1.1 passes."""
+    import dataclasses
+
+    from pomona.silhouette import fit_silhouette
+    from pomona.sizing import _implausible_aspect
+
+    ids, depth = render_spheres([((0.0, 0.0, 1.0), 0.04)])
+    sil = fit_silhouette(ids == 1, CAM, depth)
+    assert not _implausible_aspect(sil)
+    for ratio, bad in ((0.8, False), (1.1, False), (1.45, True), (0.6, True)):
+        tall = dataclasses.replace(sil, tan_axes=np.array([0.04, 0.04 * ratio]))
+        assert _implausible_aspect(tall) == bad

@@ -31,7 +31,7 @@ from pomona.errors import PomonaError
 from pomona.fit import RansacParams, SphereFit, fit_sphere_ransac
 from pomona.fit.sphere import distances
 from pomona.separate import drop_foreign
-from pomona.silhouette import SilhouetteFit, fit_silhouette
+from pomona.silhouette import APPLE_ASPECT_PRIOR, SilhouetteFit, fit_silhouette
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +50,10 @@ SPHERE_LATERAL_RMSE = 1.0
 # spheres: 8.5 mm RMS against 3 mm stated; errors over stated uncertainties had RMS 2.5 there,
 # 1.0 on the Kinect v2 sets). 1.5-4 tried on the benchmark and the held-out set: 2 best on both.
 SPHERE_RADIUS_RMSE = 2.0
+
+# An outline whose height / width is this many prior sigmas from a fruit's is not one (a mask
+# run onto a neighbour; 2.5-4 tried on the benchmark and the held-out set: 3 best on both).
+ASPECT_SIGMAS = 3.0
 
 # Shape-model uncertainty of an outline-based estimate, per unit of diameter and of the hidden
 # share of the outline (diameter and centre), and a floor on the centre's (metres).
@@ -327,6 +331,13 @@ def _outline_reading(
     return _Outline(sil.axis * dist, r, r_se, 2.0 * dist * across)
 
 
+def _implausible_aspect(sil: SilhouetteFit) -> bool:
+    """Whether the outline's height / width lies beyond ``ASPECT_SIGMAS`` of the fruit aspect
+    prior (log-normal, :data:`pomona.silhouette.APPLE_ASPECT_PRIOR`)."""
+    mu, sigma = APPLE_ASPECT_PRIOR
+    return abs(math.log(sil.tan_axes[1] / sil.tan_axes[0]) - mu) > ASPECT_SIGMAS * sigma
+
+
 def _one_surface(points: np.ndarray, cfg: SizingConfig) -> bool:
     """Whether (N, 3) points could be one fruit's seen surface: their distances from the camera
     spread (1.4826 MAD) over less than the largest admissible radius."""
@@ -495,6 +506,11 @@ def measure_fruit_rgbd(
             )
         except PomonaError as exc:
             log.debug("silhouette fit failed: %s", exc)
+    if sil is not None and _implausible_aspect(sil):
+        # An outline no fruit has (its free edges run along a neighbour or a leaf the mask ran
+        # onto): it would place the fruit a centimetre or more off.
+        log.debug("silhouette rejected: aspect %.2f", sil.tan_axes[1] / sil.tan_axes[0])
+        sil = None
     if sil is not None and sil.visible_fraction < 0.5 * sil.free_fraction:
         # Most of the outline is free, yet the fit says most of the fruit is hidden: the free
         # edges are not a fruit's limb (a fruit cut by the image border, a wrong mask).
