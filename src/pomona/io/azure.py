@@ -44,6 +44,7 @@ from pomona.registration import (
     depth_to_color,
     ray_spacing,
     register_depth,
+    undistort_maps,
 )
 
 log = logging.getLogger(__name__)
@@ -392,14 +393,7 @@ def extract_recording(
         rays = depth_rays(d_cam)
         spacing = ray_spacing(rays)
         rot, trans = depth_to_color(d_cam, c_cam)
-        maps = cv2.initUndistortRectifyMap(
-            c_cam.matrix,
-            c_cam.distortion,
-            None,
-            c_cam.matrix,
-            (cam.width, cam.height),
-            cv2.CV_16SC2,
-        )
+        maps = undistort_maps(c_cam)
         out.mkdir(parents=True, exist_ok=True)
         write_intrinsics(out, cam, depth_scale=DEPTH_SCALE)
         try:
