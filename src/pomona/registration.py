@@ -23,6 +23,7 @@ from pomona.errors import InputError
 
 __all__ = [
     "LensCamera",
+    "Registration",
     "depth_rays",
     "depth_to_color",
     "ray_spacing",
@@ -186,3 +187,23 @@ def undistort_maps(cam: LensCamera):
     return cv2.initUndistortRectifyMap(
         cam.matrix, cam.distortion, None, cam.matrix, (cam.width, cam.height), cv2.CV_16SC2
     )
+
+
+class Registration:
+    """A rig's registration, set up once (rays, footprints, extrinsics, undistortion maps) and
+    applied frame by frame: ``registration(color_raw, depth_mm)`` gives the colour camera's
+    pinhole image and its depth (metres, 0 missing); ``registration.camera`` is that camera."""
+
+    def __init__(self, depth: LensCamera, color: LensCamera):
+        self.camera = color.pinhole()
+        self._rays = depth_rays(depth)
+        self._spacing = ray_spacing(self._rays)
+        self._rot, self._trans = depth_to_color(depth, color)
+        self._maps = undistort_maps(color)
+
+    def __call__(self, color_raw: np.ndarray, depth_mm: np.ndarray):
+        rgb = cv2.remap(color_raw, *self._maps, cv2.INTER_LINEAR)
+        depth = register_depth(
+            depth_mm, self._rays, self._rot, self._trans, self.camera, self._spacing
+        )
+        return rgb, depth

@@ -38,14 +38,7 @@ import numpy as np
 
 from pomona.errors import InputError
 from pomona.io.rgbd import ExtractedRecording, write_color_png, write_depth_png, write_intrinsics
-from pomona.registration import (
-    LensCamera,
-    depth_rays,
-    depth_to_color,
-    ray_spacing,
-    register_depth,
-    undistort_maps,
-)
+from pomona.registration import LensCamera, Registration
 
 log = logging.getLogger(__name__)
 
@@ -389,11 +382,8 @@ def extract_recording(
             (rec.depth.width, rec.depth.height),
             (rec.color.width, rec.color.height),
         )
-        cam = c_cam.pinhole()
-        rays = depth_rays(d_cam)
-        spacing = ray_spacing(rays)
-        rot, trans = depth_to_color(d_cam, c_cam)
-        maps = undistort_maps(c_cam)
+        reg = Registration(d_cam, c_cam)
+        cam = reg.camera
         out.mkdir(parents=True, exist_ok=True)
         write_intrinsics(out, cam, depth_scale=DEPTH_SCALE)
         try:
@@ -407,9 +397,8 @@ def extract_recording(
                 if c_path.is_file() and d_path.is_file():
                     reused += 1
                 else:
-                    rgb = cv2.remap(_decode_color(rec.color, c_bytes), *maps, cv2.INTER_LINEAR)
-                    depth = register_depth(
-                        _decode_depth(rec.depth, d_bytes), rays, rot, trans, cam, spacing
+                    rgb, depth = reg(
+                        _decode_color(rec.color, c_bytes), _decode_depth(rec.depth, d_bytes)
                     )
                     write_color_png(c_path, rgb)
                     write_depth_png(d_path, depth, DEPTH_SCALE)

@@ -27,7 +27,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from pomona.errors import InputError
@@ -40,14 +39,7 @@ from pomona.io.rgbd import (
     write_depth_png,
     write_intrinsics,
 )
-from pomona.registration import (
-    LensCamera,
-    depth_rays,
-    depth_to_color,
-    ray_spacing,
-    register_depth,
-    undistort_maps,
-)
+from pomona.registration import LensCamera, Registration
 
 __all__ = ["Rig", "read_rig", "register_folder"]
 
@@ -150,11 +142,8 @@ def register_folder(
     frame that cannot be read or whose size is not its camera's."""
     raw, out = Path(raw), Path(out)
     frames = _frames(raw)
-    cam = rig.color.pinhole()
-    rays = depth_rays(rig.depth)
-    spacing = ray_spacing(rays)
-    rot, trans = depth_to_color(rig.depth, rig.color)
-    maps = undistort_maps(rig.color)
+    reg = Registration(rig.depth, rig.color)
+    cam = reg.camera
     out.mkdir(parents=True, exist_ok=True)
     write_intrinsics(out, cam, depth_scale=1000.0)
     written = reused = 0
@@ -172,10 +161,8 @@ def register_folder(
                         f"{c.width}x{c.height}"
                     )
             mm = np.round(np.nan_to_num(depth_m, nan=0.0, posinf=0.0) * 1000.0)
-            registered = register_depth(
-                np.clip(mm, 0, 65535).astype(np.uint16), rays, rot, trans, cam, spacing
-            )
-            write_color_png(c_path, cv2.remap(color, *maps, cv2.INTER_LINEAR))
+            rgb, registered = reg(color, np.clip(mm, 0, 65535).astype(np.uint16))
+            write_color_png(c_path, rgb)
             write_depth_png(d_path, registered, 1000.0)
             written += 1
         if progress is not None:
