@@ -506,9 +506,15 @@ def measure_fruit_rgbd(
             )
         except PomonaError as exc:
             log.debug("silhouette fit failed: %s", exc)
-    if sil is not None and _implausible_aspect(sil):
+    if (
+        sil is not None
+        and sph is not None
+        and _implausible_aspect(sil)
+        and _one_surface(points, cfg)
+    ):
         # An outline no fruit has (its free edges run along a neighbour or a leaf the mask ran
-        # onto): it would place the fruit a centimetre or more off.
+        # onto) would place the fruit a centimetre or more off: the depth sizes it (where the
+        # depth is one surface; else the outline is all there is to place the fruit by).
         log.debug("silhouette rejected: aspect %.2f", sil.tan_axes[1] / sil.tan_axes[0])
         sil = None
     if sil is not None and sil.visible_fraction < 0.5 * sil.free_fraction:
