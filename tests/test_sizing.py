@@ -257,3 +257,14 @@ def test_an_outline_no_fruit_has_is_not_used():
     for ratio, bad in ((0.8, False), (1.1, False), (1.45, True), (0.6, True)):
         tall = dataclasses.replace(sil, tan_axes=np.array([0.04, 0.04 * ratio]))
         assert _implausible_aspect(tall) == bad
+    # Without usable depth the outline is all there is: kept, however tall (a dark fruit's
+    # mask; its scattered depth would place it a metre off).
+    from spheres import render_spheroids
+
+    rng = np.random.default_rng(4)
+    ids, _depth = render_spheroids([((0.1, -0.05, 0.6), 0.035, 0.055)])
+    mask = ids == 1
+    junk = np.where(mask & (rng.random(mask.shape) < 0.03), rng.uniform(0.5, 3.3, mask.shape), 0.0)
+    est = measure_fruit_rgbd(mask, junk, CAM, rng=rng)
+    assert est is not None and est.method == "silhouette+size"
+    assert _implausible_aspect(est.silhouette)
