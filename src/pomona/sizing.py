@@ -429,16 +429,17 @@ def _off_sphere(mask, depth, fx, fy, cx, cy, c, r, limit):
     return out if any_off else None
 
 
-def _sphere_floor(sph: SphereFit, cfg: SizingConfig) -> float:
-    """The systematic floor (metres) on a sphere's radius error: ``sphere_floor``, or
-    ``SPHERE_RADIUS_RMSE`` times its residual RMS on noisier depth."""
-    return max(cfg.sphere_floor, SPHERE_RADIUS_RMSE * float(sph.rmse))
+def _sphere_radius_se(sph: SphereFit, cfg: SizingConfig) -> float:
+    """A sphere's radius standard error, metres: its fit's, with a systematic floor of
+    ``sphere_floor`` or ``SPHERE_RADIUS_RMSE`` times its residual RMS on noisier depth."""
+    floor = max(cfg.sphere_floor, SPHERE_RADIUS_RMSE * float(sph.rmse))
+    return math.hypot(float(sph.radius_std), floor)
 
 
 def _fuse(o: _Outline, sph: SphereFit, sil: SilhouetteFit, cfg: SizingConfig):
     """Outline and sphere that agree, combined by their uncertainties: (centre, its per-axis
     variance, radius, its standard error, diameter)."""
-    s_se = math.hypot(float(sph.radius_std), _sphere_floor(sph, cfg))
+    s_se = _sphere_radius_se(sph, cfg)
     w1, w2 = 1 / o.radius_se**2, 1 / s_se**2
     r_f = (w1 * o.radius + w2 * sph.radius) / (w1 + w2)
     diam = o.diameter * r_f / o.radius
@@ -569,7 +570,7 @@ def measure_fruit_rgbd(
     else:
         center, r = sph.center, sph.radius
         diam = 2 * r
-        d_se = 2 * math.hypot(float(sph.radius_std), _sphere_floor(sph, cfg))
+        d_se = 2 * _sphere_radius_se(sph, cfg)
         c_se = np.hypot(np.asarray(sph.center_std, float), cfg.sphere_floor)
         method = "sphere"
         gap = _depth_gap(points, center, r)
