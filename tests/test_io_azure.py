@@ -95,11 +95,13 @@ def test_extraction_registers_depth_and_undistorts_colour(frame, recording, tmp_
     assert again.names == ("frame_000000",) and (again.written, again.reused) == (0, 1)
 
 
-def test_colour_formats_and_unpaired_frames(frame, tmp_path):
+def test_colour_formats_unpaired_frames_and_trailing_calibration(frame, tmp_path):
     ref = None
     for fmt in ("BGRA", "NV12"):
         path = tmp_path / f"{fmt}.mkv"
-        A.write_mkv(path, [frame, frame, frame], CAL, color_format=fmt, drop_depth=(1,))
+        A.write_mkv(
+            path, [frame, frame, frame], CAL, color_format=fmt, drop_depth=(1,), header_last=True
+        )
         rec = extract_recording(path, tmp_path / fmt)
         # the capture without its depth frame is passed over
         assert rec.names == ("frame_000000", "frame_000001")

@@ -278,15 +278,21 @@ def _open(path: Path, stream) -> _Recording:
     try:
         doc = _schema().load(stream)
         segment = next(el for el in doc if el.name == "Segment")
-        parts = {}
-        for el in segment:
-            if el.name == "Cluster":
-                break  # the header elements come first (k4arecorder writes them so)
-            parts.setdefault(el.name, el)
     except StopIteration as exc:
         raise InputError(f"{path} is not a Matroska file (no segment)") from exc
     except (OSError, ValueError, TypeError, KeyError) as exc:
         raise InputError(f"{path} is not a readable Matroska file: {exc}") from exc
+    # The segment's other elements (tracks, attachments, tags) may stand before the clusters or
+    # after them: all are looked at (passing over a cluster reads only its header).
+    parts = {}
+    try:
+        for el in segment:
+            if el.name != "Cluster":
+                parts.setdefault(el.name, el)
+    except (OSError, ValueError, TypeError, KeyError) as exc:
+        if not parts:
+            raise InputError(f"{path} is not a readable Matroska file: {exc}") from exc
+        log.debug("%s: stopped looking for its header elements at damage (%s)", path, exc)
     tracks = [_track(e) for e in parts["Tracks"]] if "Tracks" in parts else []
     by_name = {t.name: t for t in tracks}
     missing = [n for n in ("COLOR", "DEPTH") if n not in by_name]

@@ -147,9 +147,11 @@ def write_mkv(
     with_depth: bool = True,
     period_us: int = 33333,
     drop_depth: tuple[int, ...] = (),
+    header_last: bool = False,
 ) -> None:
     """Write ``frames`` as a k4arecorder recording (colour as MJPEG, NV12 or BGRA); the captures
-    numbered in ``drop_depth`` lose their depth frame."""
+    numbered in ``drop_depth`` lose their depth frame; with ``header_last`` the tags and the
+    calibration come after the clusters (as some muxers write them)."""
     import ebmlite
 
     schema = ebmlite.loadSchema("matroska.xml")
@@ -233,6 +235,10 @@ def write_mkv(
             blocks.append(_block(2, 0, f.depth_raw.astype(">u2").tobytes()))
         clusters.append({"Timecode": k * period_us, "SimpleBlock": blocks})
     segment["Cluster"] = clusters
+    if header_last:
+        for key in ("Tags", "Attachments"):
+            if key in segment:
+                segment[key] = segment.pop(key)  # to the end of the (ordered) dict
     doc = {
         "EBML": {
             "EBMLVersion": 1,
