@@ -13,8 +13,8 @@ depth camera's own geometry) and the device's factory calibration as an attachme
    pinhole), so the sequence's ``intrinsics.json`` is exact;
 3. each depth pixel's ray (undistorted once per recording; rays outside the lens model's valid
    radius are dropped, as the SDK does) is scaled by its depth, moved into the colour camera by the
-   calibration's extrinsics and drawn into the colour image as a square of the size it covers
-   there, the nearest surface winning (a z-buffer).
+   calibration's extrinsics and drawn into the colour image as the rectangle it covers there,
+   the nearest surface winning (a z-buffer; :mod:`pomona.registration`).
 
 Frames go to ``OUT/color/NAME.png``, ``OUT/depth/NAME.png`` (millimetres, ``depth_scale`` 1000)
 and ``OUT/intrinsics.json``, named by the index of the colour + depth pair in the recording
