@@ -27,9 +27,9 @@ from pomona.io import azure
 from pomona.synth.scene import SceneConfig, make_scene, rgbd_camera_poses
 
 
-def register_numpy(depth_mm, rays, spacing, rot, trans, cam):
+def register_numpy(depth_m, rays, spacing, rot, trans, cam):
     """The registration of :func:`pomona.registration.register_depth`, vectorised in NumPy."""
-    z = depth_mm.astype(np.float64).ravel() * 1e-3
+    z = depth_m.astype(np.float64).ravel()
     xy = rays.reshape(-1, 2)
     ok = (z > 0) & np.isfinite(xy[:, 0])
     p = np.c_[xy[ok] * z[ok, None], z[ok]]
@@ -91,11 +91,12 @@ def main() -> None:
         jpg = cv2.imencode(".jpg", frame.color_raw[:, :, ::-1])[1].tobytes()
         t_dec, rgb = best(lambda: cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR))
         t_und, _ = best(lambda: cv2.remap(rgb, *maps, cv2.INTER_LINEAR))
-        registration.register_depth(frame.depth_raw, rays, rot, trans, cam, spacing)  # compile
+        depth_m = frame.depth_raw / 1000.0
+        registration.register_depth(depth_m, rays, rot, trans, cam, spacing)  # compile
         t_reg, ours = best(
-            lambda: registration.register_depth(frame.depth_raw, rays, rot, trans, cam, spacing)
+            lambda: registration.register_depth(depth_m, rays, rot, trans, cam, spacing)
         )
-        t_np, theirs = best(lambda: register_numpy(frame.depth_raw, rays, spacing, rot, trans, cam))
+        t_np, theirs = best(lambda: register_numpy(depth_m, rays, spacing, rot, trans, cam))
         same = np.array_equal(ours > 0, theirs > 0) and np.allclose(ours, theirs, atol=1e-6)
         t0 = time.perf_counter()
         rec = azure.extract_recording(path, Path(tmp) / "seq")

@@ -21,7 +21,7 @@ def check_registered(ref, frame, d_cam: LensCamera, c_cam: LensCamera) -> None:
     d, t = ref.depth_m, frame.depth_true
     # Where the depth camera sees (its field of view, less parallax shadows), depth lands ...
     rot, trans = depth_to_color(d_cam, c_cam)
-    flat = np.full((d_cam.height, d_cam.width), 1500, np.uint16)
+    flat = np.full((d_cam.height, d_cam.width), 1.5)
     fov = register_depth(flat, depth_rays(d_cam), rot, trans, c_cam.pinhole()) > 0
     fov = cv2.erode(fov.astype(np.uint8), np.ones((61, 61), np.uint8)).astype(bool)
     seen = frame.seen & fov

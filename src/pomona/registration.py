@@ -111,7 +111,7 @@ def ray_spacing(rays: np.ndarray) -> np.ndarray:
 
 
 def register_depth(
-    depth_mm: np.ndarray,
+    depth_m: np.ndarray,
     rays: np.ndarray,
     rotation: np.ndarray,
     translation: np.ndarray,
@@ -121,7 +121,7 @@ def register_depth(
     """A depth image in the depth camera's geometry drawn into the (undistorted) colour camera.
 
     Args:
-        depth_mm: (Hd, Wd) uint16 millimetres, 0 missing.
+        depth_m: (Hd, Wd) metres in the depth camera's geometry, 0 or NaN missing.
         rays: (Hd, Wd, 2) from :func:`depth_rays`.
         rotation, translation: depth camera to colour camera (:func:`depth_to_color`).
         color: the colour camera (a pinhole: the undistorted image's).
@@ -130,13 +130,13 @@ def register_depth(
     Returns:
         (H, W) float32 metres along the colour camera's axis, 0 where no depth lands.
     """
-    d = np.asarray(depth_mm)
+    d = np.asarray(depth_m, dtype=np.float64)
     if d.shape != rays.shape[:2]:
         raise InputError(f"depth frame {d.shape} does not match its calibration {rays.shape[:2]}")
     if spacing is None:
         spacing = ray_spacing(rays)
     return _splat(
-        np.ascontiguousarray(d, dtype=np.uint16),
+        np.ascontiguousarray(d),
         np.ascontiguousarray(rays, dtype=np.float64),
         np.ascontiguousarray(spacing, dtype=np.float64),
         np.ascontiguousarray(rotation, dtype=np.float64),
@@ -156,9 +156,9 @@ def _splat(depth, rays, spacing, rot, t, fx, fy, cx, cy, width, height):
     hd, wd = depth.shape
     for i in range(hd):
         for j in range(wd):
-            z = depth[i, j] * 0.001
+            z = depth[i, j]
             x, y = rays[i, j, 0], rays[i, j, 1]
-            if z <= 0.0 or not (np.isfinite(x) and np.isfinite(y)):
+            if not (z > 0.0 and np.isfinite(x) and np.isfinite(y)):
                 continue
             px, py = x * z, y * z
             qx = rot[0, 0] * px + rot[0, 1] * py + rot[0, 2] * z + t[0]
@@ -191,7 +191,7 @@ def undistort_maps(cam: LensCamera):
 
 class Registration:
     """A rig's registration, set up once (rays, footprints, extrinsics, undistortion maps) and
-    applied frame by frame: ``registration(color_raw, depth_mm)`` gives the colour camera's
+    applied frame by frame: ``registration(color_raw, depth_m)`` gives the colour camera's
     pinhole image and its depth (metres, 0 missing); ``registration.camera`` is that camera."""
 
     def __init__(self, depth: LensCamera, color: LensCamera):
@@ -201,9 +201,9 @@ class Registration:
         self._rot, self._trans = depth_to_color(depth, color)
         self._maps = undistort_maps(color)
 
-    def __call__(self, color_raw: np.ndarray, depth_mm: np.ndarray):
+    def __call__(self, color_raw: np.ndarray, depth_m: np.ndarray):
         rgb = cv2.remap(color_raw, *self._maps, cv2.INTER_LINEAR)
         depth = register_depth(
-            depth_mm, self._rays, self._rot, self._trans, self.camera, self._spacing
+            depth_m, self._rays, self._rot, self._trans, self.camera, self._spacing
         )
         return rgb, depth

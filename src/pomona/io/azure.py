@@ -254,13 +254,13 @@ def _decode_color(track: _Track, data: bytes) -> np.ndarray:
 
 
 def _decode_depth(track: _Track, data: bytes) -> np.ndarray:
-    """(H, W) uint16 millimetres of one depth frame (``b16g``, big-endian)."""
+    """(H, W) metres of one depth frame (``b16g``: big-endian millimetres, 0 missing)."""
     buf = np.frombuffer(data, ">u2")
     if buf.size != track.width * track.height:
         raise InputError(
             f"a depth frame of {len(data)} bytes is not {track.width}x{track.height} 16-bit"
         )
-    return buf.reshape(track.height, track.width).astype(np.uint16)
+    return buf.reshape(track.height, track.width) / DEPTH_SCALE
 
 
 @dataclass(frozen=True)

@@ -160,8 +160,7 @@ def register_folder(
                         f"{name}: the {what} image is {img.shape[1]}x{img.shape[0]}, its camera "
                         f"{c.width}x{c.height}"
                     )
-            mm = np.round(np.nan_to_num(depth_m, nan=0.0, posinf=0.0) * 1000.0)
-            rgb, registered = reg(color, np.clip(mm, 0, 65535).astype(np.uint16))
+            rgb, registered = reg(color, depth_m)
             write_color_png(c_path, rgb)
             write_depth_png(d_path, registered, 1000.0)
             written += 1
