@@ -7,7 +7,13 @@ camera) is compared with the same computation written in NumPy in this process (
 pixel projected at once, its footprint drawn by ``np.minimum.at`` over the offsets it covers):
 the same image, and the ratio of their times.
 
-    .venv/bin/python benchmarks/bench_azure.py [--frames 10]
+With ``--road``, the RGB-D road's accuracy on extracted recordings (``pomona.synth.k4a``'s device
+with the Azure Kinect sensor model: noise, flying pixels, dropouts, per-frame offset) against its
+accuracy on the simulator's own frames of the same scenes and distances (``bench_rgbd``'s
+azure-apple set: depth rendered in the colour camera, no registration): what the registration
+and the lenses cost.
+
+    .venv/bin/python benchmarks/bench_azure.py [--frames 10] [--road]
 """
 
 from __future__ import annotations
@@ -70,6 +76,8 @@ def best(f, repeats=3):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--road", action="store_true", help="also the road's accuracy")
+    ap.add_argument("--trees", type=int, default=6, help="with --road: trees (3 frames each)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     scene = make_scene(SceneConfig(n_fruits=18, n_leaves=200), seed=3)
@@ -121,6 +129,51 @@ def main() -> None:
         f"extract_recording end to end (PNG writing included): {t_all / len(rec.names) * 1000:.0f} "
         f"ms a frame over {len(rec.names)} frames ({t_all:.1f} s with the set-up)"
     )
+    if args.road:
+        road_accuracy(tuple(102 + 500 * k for k in range(args.trees)))
+
+
+def road_accuracy(seeds: tuple[int, ...]) -> None:
+    """The colour road on extracted recordings vs the simulator's registered frames."""
+    import shutil
+
+    import bench_rgbd as b
+    from pomona.eval.fruits import evaluate_fruits
+    from pomona.pipelines import rgbd as road
+    from pomona.synth.dataset import RGBDDatasetSpec, write_rgbd_dataset
+
+    cfg = road.RGBDConfig()
+    rows = {"extracted .mkv": ([], []), "simulator's frames": ([], [])}
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in seeds:
+            rec_dir, sim_dir = Path(tmp) / f"rec{seed}", Path(tmp) / f"sim{seed}"
+            opts = {"frames": 3, "seed": seed, "species": "apple", "lighting": "cloudy"}
+            k4a.write_recording(rec_dir, cultivars=("red", "bicolor"), **opts)
+            seq = rec_dir / "seq"
+            azure.extract_recording(rec_dir / "recording.mkv", seq)
+            shutil.copy(rec_dir / "truth.json", seq / "truth.json")
+            write_rgbd_dataset(
+                sim_dir,
+                RGBDDatasetSpec(
+                    sensor="azure_kinect", resolution=(1280, 720), cultivars=("red", "bicolor"),
+                    **opts,
+                ),
+            )  # fmt: skip
+            for key, folder in (("extracted .mkv", seq), ("simulator's frames", sim_dir)):
+                preds, truths, *_ = b.run_set(folder, "color", cfg)
+                rows[key][0].extend(preds)
+                rows[key][1].extend(truths)
+    print(
+        f"\nthe colour road, {len(seeds)} trees x 3 frames at 1.0 / 1.2 / 1.5 m, Azure Kinect model:"
+    )
+    print(
+        f"{'frames':20s} {'truths':>6s} {'F1':>6s} {'radius RMSE mm':>15s} {'centre MAE mm':>14s}"
+    )
+    for key, (preds, truths) in rows.items():
+        g = evaluate_fruits(preds, truths).overall
+        print(
+            f"{key:20s} {g.n_true:6d} {g.f1:6.3f} {g.radius_rmse_mm:15.2f} {g.center_mae_mm:14.2f}"
+        )
 
 
 if __name__ == "__main__":

@@ -168,3 +168,18 @@ def test_lens_projection_is_opencvs():
     u, v = np.meshgrid(np.arange(640.0), np.arange(576.0))
     back = _project(rays[ok], cam)
     np.testing.assert_allclose(back, np.c_[u[ok], v[ok]], atol=0.01)
+
+
+def test_pomona_synth_azure_then_rgbd_then_evaluate(tmp_path, capsys):
+    """The try-it-without-a-device path: a synthetic recording with the Azure Kinect's noise,
+    its truth, the road on it and the evaluation."""
+    rec, run = tmp_path / "rec", tmp_path / "run"
+    argv = ["synth", "azure", "--out", str(rec), "--frames", "1", "--fruits", "10"]
+    assert main([*argv, "--leaves", "80", "--cultivars", "red", "--distance", "1.0"]) == 0
+    truth = json.loads((rec / "truth.json").read_text())
+    assert [f["name"] for f in truth["frames"]] == ["frame_000000"]
+    assert main(["rgbd", str(rec / "recording.mkv"), "--out", str(run), "--quiet"]) == 0
+    assert main(["evaluate", str(run), "--truth", str(rec / "truth.json")]) == 0
+    ev = json.loads((run / "evaluation.json").read_text())["overall"]
+    assert ev["f1"] > 0.7
+    assert ev["radius_rmse_mm"] < 2.5 and ev["center_mae_mm"] < 4.0

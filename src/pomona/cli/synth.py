@@ -3,7 +3,9 @@
 - ``pomona synth rgbd``: RGB-D frames from a simulated sensor (colour, depth, intrinsics, COCO
   annotations, truth);
 - ``pomona synth views``: a phone-video-like image sequence around one tree, with camera poses and
-  ArUco markers.
+  ArUco markers;
+- ``pomona synth azure``: an Azure Kinect recording (``.mkv``, as ``k4arecorder`` writes it) of
+  one tree, with truth: to try ``pomona rgbd REC.mkv`` without a device.
 """
 
 from __future__ import annotations
@@ -68,6 +70,25 @@ def register(subparsers) -> None:
     r.add_argument("--segmentation", choices=["rle", "polygon"], default="rle", help="COCO masks")
     r.set_defaults(func=run_rgbd)
 
+    a = sub.add_parser("azure", help="an Azure Kinect recording (.mkv) of one tree, with truth")
+    a.add_argument("--frames", type=int, default=3, help="captures (default 3)")
+    a.add_argument("--seed", type=int, default=0, help="seed of scene, poses and noise")
+    a.add_argument("--out", required=True, help="output directory (recording.mkv, truth.json)")
+    a.add_argument(
+        "--distance", type=float, nargs="+", default=[1.0, 1.2, 1.5],
+        help="camera-to-row distances in metres, cycled (default 1.0 1.2 1.5)",
+    )  # fmt: skip
+    a.add_argument("--fruits", type=int, default=30)
+    a.add_argument("--leaves", type=int, default=600)
+    a.add_argument("--species", choices=["apple", "pomegranate", "mixed"], default="apple")
+    a.add_argument(
+        "--cultivars", nargs="+", choices=list(APPLE_CULTIVARS), default=list(APPLE_CULTIVARS),
+        help="apple colours to draw from (default: all)",
+    )  # fmt: skip
+    a.add_argument("--lighting", choices=sorted(LIGHTING_PRESETS), default="cloudy")
+    a.add_argument("--ideal", action="store_true", help="no sensor noise (the geometry alone)")
+    a.set_defaults(func=run_azure)
+
     v = sub.add_parser(
         "views", help="an image sequence around one tree, with poses and ArUco markers"
     )
@@ -116,6 +137,31 @@ def run_rgbd(args) -> int:
     print(
         f"wrote {len(doc['frames'])} {doc['sensor']} frames "
         f"({n_vis} visible fruit instances) to {args.out}"
+    )
+    return 0
+
+
+def run_azure(args) -> int:
+    from pomona.synth.k4a import write_recording
+
+    if args.frames < 1:
+        raise InputError(f"--frames must be >= 1, got {args.frames}")
+    doc = write_recording(
+        args.out,
+        frames=args.frames,
+        seed=args.seed,
+        distances_m=tuple(args.distance),
+        n_fruits=args.fruits,
+        n_leaves=args.leaves,
+        species=args.species,
+        cultivars=tuple(args.cultivars),
+        sensor=None if args.ideal else "azure_kinect",
+        lighting=args.lighting,
+    )
+    print(
+        f"wrote {len(doc['frames'])} captures to {args.out}/recording.mkv and the truth to "
+        f"{args.out}/truth.json; try: pomona rgbd {args.out}/recording.mkv --out RUN && "
+        f"pomona evaluate RUN --truth {args.out}/truth.json"
     )
     return 0
 

@@ -18,11 +18,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pomona._rng import as_rng
 from pomona.camera import CameraIntrinsics
+from pomona.io.atomic import write_json_atomic
 from pomona.io.azure import parse_calibration
 from pomona.registration import LensCamera
-from pomona.synth.render import render
-from pomona.synth.truth import frame_truth
+from pomona.synth.dataset import frame_truth_json, scene_truth_json
+from pomona.synth.render import get_lighting, render
+from pomona.synth.scene import SceneConfig, make_scene, rgbd_camera_poses
+from pomona.synth.sensors import simulate_color, simulate_depth
+from pomona.synth.truth import EASY_MIN_VISIBLE, HARD_MAX_VISIBLE, frame_truth
 
 DEPTH_SIZE = (640, 576)  # NFOV unbinned
 COLOR_SIZE = (1280, 720)  # 720p
@@ -76,6 +81,7 @@ class Frame:
     depth_true: np.ndarray
     seen: np.ndarray  # (H, W) bool: the colour pixel's surface is in the depth camera's view
     truth: object  # pomona.synth.truth.FrameTruth of the colour camera's view
+    instance_ids: np.ndarray  # (H, W) the colour camera's fruit ids (0 none)
 
 
 def _distort_map(cam: LensCamera, pinhole: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -91,9 +97,19 @@ def _distort_map(cam: LensCamera, pinhole: np.ndarray) -> tuple[np.ndarray, np.n
     return m[..., 0], m[..., 1]
 
 
-def capture(scene, world_from_device: np.ndarray, cal: dict) -> Frame:
+def capture(
+    scene,
+    world_from_device: np.ndarray,
+    cal: dict,
+    *,
+    lighting: str = "cloudy",
+    sensor: str | None = None,
+    rng=None,
+) -> Frame:
     """Render one capture of ``scene`` by the device at ``world_from_device`` (4x4; the depth
-    camera's pose)."""
+    camera's pose). With ``sensor`` (a :mod:`pomona.synth.sensors` model, e.g.
+    ``"azure_kinect"``) the raw images carry its noise, flying pixels, dropouts and per-frame
+    offset, drawn from ``rng``; without, they are ideal (the geometry alone)."""
     d_cam, c_cam = parse_calibration(json.dumps(cal), DEPTH_SIZE, COLOR_SIZE)
     poses = {}
     for name, cam in (("depth", d_cam), ("color", c_cam)):
@@ -106,13 +122,19 @@ def capture(scene, world_from_device: np.ndarray, cal: dict) -> Frame:
     wide = CameraIntrinsics(
         2 * p.width, 2 * p.height, p.fx, p.fy, p.cx + p.width / 2, p.cy + p.height / 2
     )
-    d_out = render(scene, wide, poses["depth"], "cloudy")
-    c_out = render(scene, c_cam.pinhole(), poses["color"], "cloudy")
+    light = get_lighting(lighting)
+    d_out = render(scene, wide, poses["depth"], light)
+    c_out = render(scene, c_cam.pinhole(), poses["color"], light)
+    depth, color = d_out.depth.astype(np.float32), c_out.color
+    if sensor is not None:
+        rng = as_rng(rng)
+        depth = simulate_depth(d_out, sensor, rng)
+        color = simulate_color(c_out, sensor, rng, exposure=light.exposure)
     mx, my = _distort_map(d_cam, wide.K)
-    depth_raw = cv2.remap(d_out.depth.astype(np.float32), mx, my, cv2.INTER_NEAREST)
+    depth_raw = cv2.remap(depth, mx, my, cv2.INTER_NEAREST)
     depth_raw = np.where(np.isfinite(depth_raw) & (depth_raw > 0), depth_raw, 0)
     mx, my = _distort_map(c_cam, c_cam.matrix)
-    color_raw = cv2.remap(c_out.color, mx, my, cv2.INTER_LINEAR)
+    color_raw = cv2.remap(color, mx, my, cv2.INTER_LINEAR)
     # Which colour pixels' surfaces the depth camera sees (not hidden from it by parallax).
     pts = c_cam.pinhole().backproject(c_out.depth.astype(float))  # (N, 3) colour camera
     ok = np.isfinite(c_out.depth) & (c_out.depth > 0)
@@ -121,10 +143,11 @@ def capture(scene, world_from_device: np.ndarray, cal: dict) -> Frame:
     iu, iv = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
     inside = (iu >= 0) & (iu < wide.width) & (iv >= 0) & (iv < wide.height)
     zd = np.zeros(len(pts))
-    zd[inside] = d_out.depth[iv[inside], iu[inside]]
+    zd[inside] = depth[iv[inside], iu[inside]]  # what the sensor returned there (0: nothing)
     seen = np.zeros(c_out.depth.shape, bool)
-    seen[ok] = inside & (np.abs(zd - dev[:, 2]) < 0.01)
+    seen[ok] = inside & (np.abs(zd - dev[:, 2]) < 0.02)
     return Frame(
+        instance_ids=c_out.instance_ids,
         truth=frame_truth(scene, c_out),
         seen=seen,
         color_raw=color_raw,
@@ -256,3 +279,63 @@ def write_mkv(
 
 def colour_camera(cal: dict) -> CameraIntrinsics:
     return parse_calibration(json.dumps(cal), DEPTH_SIZE, COLOR_SIZE)[1].pinhole()
+
+
+def write_recording(
+    out_dir: str | Path,
+    *,
+    frames: int = 3,
+    seed: int = 0,
+    distances_m: tuple[float, ...] = (1.0, 1.2, 1.5),
+    n_fruits: int = 30,
+    n_leaves: int = 600,
+    species: str = "apple",
+    cultivars: tuple[str, ...] | None = None,
+    sensor: str | None = "azure_kinect",
+    lighting: str = "cloudy",
+) -> dict:
+    """A synthetic Azure Kinect recording of one tree: ``OUT/recording.mkv`` (``frames``
+    captures from ``distances_m``, cycled, with ``sensor``'s noise) and ``OUT/truth.json``
+    (:mod:`pomona.synth.dataset`'s layout, for the colour camera's pinhole, frames named as
+    :func:`pomona.io.azure.extract_recording` names them). The scene and the poses are those
+    :func:`pomona.synth.dataset.write_rgbd_dataset` makes of the same seed and options (there,
+    the pose is the colour camera's; here the device's). Returns truth.json."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = as_rng(seed)
+    scene_seed, pose_seed, noise_seed = (int(v) for v in rng.integers(0, 2**31 - 1, 3))
+    extra = {} if cultivars is None else {"cultivars": tuple(cultivars)}
+    scene = make_scene(
+        SceneConfig(n_fruits=n_fruits, n_leaves=n_leaves, species=species, **extra),
+        seed=scene_seed,
+    )
+    poses = rgbd_camera_poses(scene, frames, distances_m, rng=pose_seed)
+    noise = as_rng(noise_seed)
+    cal = calibration_json()
+    caps, rows = [], []
+    for k, pose in enumerate(poses):
+        cap = capture(scene, pose, cal, lighting=lighting, sensor=sensor, rng=noise)
+        caps.append(cap)
+        # A fruit's "depth pixels": its visible pixels whose surface the depth camera sees.
+        fj = frame_truth_json(cap.truth, cap.instance_ids, np.where(cap.seen, 1.0, 0.0))
+        rows.append(
+            {"name": f"frame_{k:06d}", "distance_m": float(distances_m[k % len(distances_m)]), **fj}
+        )
+    write_mkv(out / "recording.mkv", caps, cal)
+    doc = {
+        "format": "pomona-synth-azure",
+        "version": 1,
+        "seed": seed,
+        "sensor": sensor or "ideal",
+        "lighting": lighting,
+        "depth_scale": 1000.0,
+        "intrinsics": colour_camera(cal).to_open3d_dict(),
+        "occlusion_classes": {
+            "easy_min_visible": EASY_MIN_VISIBLE,
+            "hard_max_visible": HARD_MAX_VISIBLE,
+        },
+        "scene": scene_truth_json(scene),
+        "frames": rows,
+    }
+    write_json_atomic(out / "truth.json", doc)
+    return doc
