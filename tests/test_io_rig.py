@@ -126,3 +126,24 @@ def test_bad_rigs_are_clear_errors(raw, tmp_path, capsys):
     ]
     assert main([*argv, "--intrinsics", "kinect_v2"]) == 2
     assert "--rig registers" in capsys.readouterr().err
+
+
+def test_depth_at_the_edge_of_the_depth_cameras_view_is_not_trusted():
+    """Colour pixels the depth camera would not see half a metre out get no depth, though the
+    background behind them is in its view: a fruit there would be placed on the background."""
+    from pomona.registration import LensCamera, Registration, seen_up_close
+
+    k = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    color = LensCamera(k, np.zeros(8), 320, 240)
+    # the depth camera 5 cm to the colour camera's right (x_c = x_d - 0.05)
+    depth = LensCamera(k, np.zeros(8), 320, 240, translation=np.array([0.05, 0.0, 0.0]))
+    reg = Registration(depth, color)
+    _, d = reg(np.zeros((240, 320, 3), np.uint8), np.full((240, 320), 3.0))
+    up_close = seen_up_close(depth, color.pinhole(), *depth_to_color(depth, color), 0.5)
+    # a band along one edge, as wide as the parallax between 0.5 m and the edge of the image
+    band = 300 * 0.05 / 0.5
+    cols = np.flatnonzero(~up_close.all(axis=0))
+    assert abs(len(cols) - band) <= 2
+    assert np.all(d[:, cols] == 0)
+    inner = np.setdiff1d(np.arange(10, 310), cols)
+    assert np.allclose(d[5:-5, inner], 3.0, atol=1e-6)

@@ -28,6 +28,7 @@ __all__ = [
     "depth_to_color",
     "ray_spacing",
     "register_depth",
+    "seen_up_close",
     "undistort_maps",
 ]
 
@@ -189,21 +190,50 @@ def undistort_maps(cam: LensCamera):
     )
 
 
+def seen_up_close(depth: LensCamera, color: CameraIntrinsics, rotation, translation, near_m):
+    """(H, W) bool over the colour camera's pinhole image: whether the depth camera sees that
+    pixel's ray ``near_m`` metres out (inside its image, where its lens model holds).
+
+    Where it does not, something that near could stand in the colour image unseen by the depth
+    camera, and the depth that lands there may be the background behind it (the two cameras'
+    fields of view part at their edges by the baseline's parallax): a fruit at the edge of the
+    depth camera's view was placed on the hedge 3 m behind it."""
+    u, v = np.meshgrid(np.arange(color.width, dtype=float), np.arange(color.height, dtype=float))
+    p_c = np.stack([(u - color.cx) / color.fx, (v - color.cy) / color.fy, np.ones_like(u)], -1)
+    p_d = (p_c.reshape(-1, 3) * near_m - translation) @ rotation  # R^T (p - t), row-wise
+    ahead = p_d[:, 2] > 0
+    xy = p_d[:, :2] / np.where(ahead, p_d[:, 2], 1.0)[:, None]
+    px = _project(xy, depth)
+    iu, iv = np.rint(px[:, 0]), np.rint(px[:, 1])
+    ok = (
+        ahead
+        & (np.sum(xy**2, axis=1) <= depth.metric_radius**2)
+        & (iu >= 0) & (iu < depth.width) & (iv >= 0) & (iv < depth.height)
+    )  # fmt: skip
+    return ok.reshape(color.height, color.width)
+
+
 class Registration:
     """A rig's registration, set up once (rays, footprints, extrinsics, undistortion maps) and
     applied frame by frame: ``registration(color_raw, depth_m)`` gives the colour camera's
-    pinhole image and its depth (metres, 0 missing); ``registration.camera`` is that camera."""
+    pinhole image and its depth (metres, 0 missing); ``registration.camera`` is that camera.
 
-    def __init__(self, depth: LensCamera, color: LensCamera):
+    Depth is kept only where the depth camera would see a surface ``near_m`` metres out along
+    the pixel's ray (:func:`seen_up_close`): elsewhere, at the edge of its field of view, it
+    may have seen the background behind something only the colour camera sees."""
+
+    def __init__(self, depth: LensCamera, color: LensCamera, near_m: float = 0.5):
         self.camera = color.pinhole()
         self._rays = depth_rays(depth)
         self._spacing = ray_spacing(self._rays)
         self._rot, self._trans = depth_to_color(depth, color)
         self._maps = undistort_maps(color)
+        self._up_close = seen_up_close(depth, self.camera, self._rot, self._trans, near_m)
 
     def __call__(self, color_raw: np.ndarray, depth_m: np.ndarray):
         rgb = cv2.remap(color_raw, *self._maps, cv2.INTER_LINEAR)
         depth = register_depth(
             depth_m, self._rays, self._rot, self._trans, self.camera, self._spacing
         )
+        depth[~self._up_close] = 0.0
         return rgb, depth
