@@ -149,6 +149,28 @@ def frame_truth_json(
     }
 
 
+def truth_document(
+    fmt: str, seed: int, sensor: str, lighting: str, intr: CameraIntrinsics, scene, frames
+) -> dict:
+    """A ``truth.json`` document: the run's settings, the occlusion classes' bounds, the scene
+    and the ``frames`` entries (:func:`frame_truth_json` plus each frame's own keys)."""
+    return {
+        "format": fmt,
+        "version": 1,
+        "seed": seed,
+        "sensor": sensor,
+        "lighting": lighting,
+        "depth_scale": DEFAULT_DEPTH_SCALE,
+        "intrinsics": intr.to_open3d_dict(),
+        "occlusion_classes": {
+            "easy_min_visible": EASY_MIN_VISIBLE,
+            "hard_max_visible": HARD_MAX_VISIBLE,
+        },
+        "scene": scene_truth_json(scene),
+        "frames": frames,
+    }
+
+
 def write_rgbd_dataset(out_dir: str | Path, spec: RGBDDatasetSpec) -> dict:
     """Generate and write a synthetic RGB-D dataset (see the module docstring); returns
     truth.json."""
@@ -215,20 +237,8 @@ def write_rgbd_dataset(out_dir: str | Path, spec: RGBDDatasetSpec) -> dict:
     write_coco(
         out / "annotations.json", coco_document(images, anns, segmentation=spec.segmentation)
     )
-    doc = {
-        "format": "pomona-synth-rgbd",
-        "version": 1,
-        "seed": spec.seed,
-        "sensor": sensor.name,
-        "lighting": light.name,
-        "depth_scale": DEFAULT_DEPTH_SCALE,
-        "intrinsics": intr.to_open3d_dict(),
-        "occlusion_classes": {
-            "easy_min_visible": EASY_MIN_VISIBLE,
-            "hard_max_visible": HARD_MAX_VISIBLE,
-        },
-        "scene": scene_truth_json(scene),
-        "frames": frames,
-    }
+    doc = truth_document(
+        "pomona-synth-rgbd", spec.seed, sensor.name, light.name, intr, scene, frames
+    )
     write_json_atomic(out / "truth.json", doc)
     return doc

@@ -23,11 +23,11 @@ from pomona.camera import CameraIntrinsics
 from pomona.io.atomic import write_json_atomic
 from pomona.io.azure import parse_calibration
 from pomona.registration import LensCamera
-from pomona.synth.dataset import frame_truth_json, scene_truth_json
+from pomona.synth.dataset import frame_truth_json, truth_document
 from pomona.synth.render import get_lighting, render
 from pomona.synth.scene import SceneConfig, make_scene, rgbd_camera_poses
 from pomona.synth.sensors import simulate_color, simulate_depth
-from pomona.synth.truth import EASY_MIN_VISIBLE, HARD_MAX_VISIBLE, frame_truth
+from pomona.synth.truth import frame_truth
 
 DEPTH_SIZE = (640, 576)  # NFOV unbinned
 COLOR_SIZE = (1280, 720)  # 720p
@@ -322,20 +322,8 @@ def write_recording(
             {"name": f"frame_{k:06d}", "distance_m": float(distances_m[k % len(distances_m)]), **fj}
         )
     write_mkv(out / "recording.mkv", caps, cal)
-    doc = {
-        "format": "pomona-synth-azure",
-        "version": 1,
-        "seed": seed,
-        "sensor": sensor or "ideal",
-        "lighting": lighting,
-        "depth_scale": 1000.0,
-        "intrinsics": colour_camera(cal).to_open3d_dict(),
-        "occlusion_classes": {
-            "easy_min_visible": EASY_MIN_VISIBLE,
-            "hard_max_visible": HARD_MAX_VISIBLE,
-        },
-        "scene": scene_truth_json(scene),
-        "frames": rows,
-    }
+    doc = truth_document(
+        "pomona-synth-azure", seed, sensor or "ideal", lighting, colour_camera(cal), scene, rows
+    )
     write_json_atomic(out / "truth.json", doc)
     return doc
