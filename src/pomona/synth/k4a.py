@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import struct
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import cv2
@@ -97,6 +98,21 @@ def _distort_map(cam: LensCamera, pinhole: np.ndarray) -> tuple[np.ndarray, np.n
     return m[..., 0], m[..., 1]
 
 
+@lru_cache(maxsize=4)
+def _device(cal_json: str):
+    """(depth camera, colour camera, the depth camera's wide pinhole canvas, the raw depth
+    image's map into it, the raw colour image's map into its pinhole) of a calibration: the
+    same for every capture of one device, so made once."""
+    d_cam, c_cam = parse_calibration(cal_json, DEPTH_SIZE, COLOR_SIZE)
+    # The depth camera's lens sees wider than its pinhole of the same matrix: render a canvas
+    # twice the size, so that the whole raw image has depth.
+    p = d_cam.pinhole()
+    wide = CameraIntrinsics(
+        2 * p.width, 2 * p.height, p.fx, p.fy, p.cx + p.width / 2, p.cy + p.height / 2
+    )
+    return d_cam, c_cam, wide, _distort_map(d_cam, wide.K), _distort_map(c_cam, c_cam.matrix)
+
+
 def capture(
     scene,
     world_from_device: np.ndarray,
@@ -110,18 +126,12 @@ def capture(
     camera's pose). With ``sensor`` (a :mod:`pomona.synth.sensors` model, e.g.
     ``"azure_kinect"``) the raw images carry its noise, flying pixels, dropouts and per-frame
     offset, drawn from ``rng``; without, they are ideal (the geometry alone)."""
-    d_cam, c_cam = parse_calibration(json.dumps(cal), DEPTH_SIZE, COLOR_SIZE)
+    d_cam, c_cam, wide, depth_map, color_map = _device(json.dumps(cal))
     poses = {}
     for name, cam in (("depth", d_cam), ("color", c_cam)):
         cam_from_device = np.eye(4)
         cam_from_device[:3, :3], cam_from_device[:3, 3] = cam.rotation, cam.translation
         poses[name] = world_from_device @ np.linalg.inv(cam_from_device)
-    # The depth camera's lens sees wider than its pinhole of the same matrix: render a canvas
-    # twice the size, so that the whole raw image has depth.
-    p = d_cam.pinhole()
-    wide = CameraIntrinsics(
-        2 * p.width, 2 * p.height, p.fx, p.fy, p.cx + p.width / 2, p.cy + p.height / 2
-    )
     light = get_lighting(lighting)
     d_out = render(scene, wide, poses["depth"], light)
     c_out = render(scene, c_cam.pinhole(), poses["color"], light)
@@ -130,11 +140,9 @@ def capture(
         rng = as_rng(rng)
         depth = simulate_depth(d_out, sensor, rng)
         color = simulate_color(c_out, sensor, rng, exposure=light.exposure)
-    mx, my = _distort_map(d_cam, wide.K)
-    depth_raw = cv2.remap(depth, mx, my, cv2.INTER_NEAREST)
+    depth_raw = cv2.remap(depth, *depth_map, cv2.INTER_NEAREST)
     depth_raw = np.where(np.isfinite(depth_raw) & (depth_raw > 0), depth_raw, 0)
-    mx, my = _distort_map(c_cam, c_cam.matrix)
-    color_raw = cv2.remap(color, mx, my, cv2.INTER_LINEAR)
+    color_raw = cv2.remap(color, *color_map, cv2.INTER_LINEAR)
     # Which colour pixels' surfaces the depth camera sees (not hidden from it by parallax).
     pts = c_cam.pinhole().backproject(c_out.depth.astype(float))  # (N, 3) colour camera
     ok = np.isfinite(c_out.depth) & (c_out.depth > 0)
