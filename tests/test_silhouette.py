@@ -128,3 +128,53 @@ def test_outline_snapped_to_colour_edges_recovers_a_shrunk_mask():
         fit_silhouette(fruit, CAM, depth, color=color[:10])
     with pytest.raises(InputError, match="occupied"):
         fit_silhouette(fruit, CAM, depth, occupied=np.zeros((10, 10), bool))
+
+
+def test_centre_prior_fixes_the_width_of_an_outline_hidden_at_the_side():
+    # A flattened fruit (80 mm wide, 68 mm tall) at 1 m with its right side behind a nearer
+    # ball: the free arc left and the aspect prior trade width for centre, ~8 mm too narrow.
+    # The fruit's depth points place its centre; under that prior the width comes back.
+    from spheres import render_spheroids
+
+    a, h = 0.04, 0.034
+    ids, depth = render_spheroids([((0.0, 0.0, 1.0), a, h), ((0.035, 0.0, 0.9), 0.045, 0.045)])
+    mask = ids == 1
+
+    def width_error(s):
+        t = s.tan_axes[0]
+        return 2 * t / math.sqrt(1 + t * t) - 2 * a
+
+    free = fit_silhouette(mask, CAM, depth)
+    assert 0.4 < free.free_fraction < 0.8
+    assert width_error(free) < -0.005
+    centred = fit_silhouette(mask, CAM, depth, center_prior=(np.array([0.0, 0.0, 1.0]), 0.001))
+    assert abs(width_error(centred)) < 0.001
+    np.testing.assert_allclose(centred.axis, [0.0, 0.0, 1.0], atol=1.5e-3)
+    # A prior too loose to say anything leaves the fit as it was.
+    loose = fit_silhouette(mask, CAM, depth, center_prior=(np.array([0.0, 0.0, 1.0]), 10.0))
+    assert abs(width_error(loose) - width_error(free)) < 2e-4
+    # With the centre known, the free share of the contour no longer gates the fit.
+    with pytest.raises(FitError, match="too occluded"):
+        fit_silhouette(mask, CAM, depth, min_free_fraction=0.9)
+    short = fit_silhouette(
+        mask,
+        CAM,
+        depth,
+        min_free_fraction=0.9,
+        center_prior=(np.array([0.0, 0.0, 1.0]), 0.001),
+    )
+    assert short.tan_axes[0] == centred.tan_axes[0]
+
+
+def test_a_wrong_centre_prior_does_not_drag_a_free_outline():
+    # The whole outline free: its points fix the centre, and a prior 8 mm off at a stated 1 mm
+    # (a sphere fitted to bad depth) pulls it by the soft loss's bounded force only.
+    from spheres import render_spheroids
+
+    a, h = 0.04, 0.034
+    ids, depth = render_spheroids([((0.0, 0.0, 1.0), a, h)])
+    wrong = np.array([0.008, 0.0, 1.0])
+    s = fit_silhouette(ids == 1, CAM, depth, center_prior=(wrong / np.linalg.norm(wrong), 0.001))
+    assert np.linalg.norm(s.axis[:2] / s.axis[2]) < 0.0003  # a plain square prior: 0.5 mm
+    t = s.tan_axes[0]
+    assert abs(2 * t / math.sqrt(1 + t * t) - 2 * a) < 0.0012

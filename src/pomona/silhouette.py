@@ -31,6 +31,12 @@ APPLE_ASPECT_PRIOR = (-0.07, 0.1)
 # Outline pixel noise assumed by the ellipse fit (pixels).
 _EDGE_NOISE_PX = 0.5
 
+# The centre prior's soft-L1 scale, in its sigmas: a prior farther than this from where the
+# outline's own points put the centre pulls with a near-constant force, so that a wrong prior (a
+# sphere fitted to noisy stereo depth) does not drag a good outline along (1-3 tried on the
+# benchmark and the held-out set, colour and true masks: 1-1.5 best).
+CENTER_PRIOR_SOFT = 1.5
+
 # Contour pixels are the centres of the mask's outermost pixels, which lie on average this far
 # (pixels) inside the true outline of a region rasterised at pixel centres (measured on discs of
 # 5-60 px radius; see tests/test_silhouette.py).
@@ -224,20 +230,29 @@ def _ellipse_residuals(pts, x, scale, jac):
 
 
 @njit
-def _ellipse_map(pts, x0, scale, mu, sig, stem, theta0, tilt_sigma, f_scale, max_iter):
+def _ellipse_map(
+    pts, x0, scale, mu, sig, stem, theta0, tilt_sigma, f_scale, max_iter, c_prior, c_sigma, c_f
+):
     """MAP ellipse of (M, 2) outline points by Levenberg-Marquardt: ``(x, ok)``, ``x`` as in
     :func:`_ellipse_residuals`.
 
     The data residuals carry a soft-L1 loss (IRLS weights ``1 / sqrt(1 + (r / f_scale)^2)``),
     the priors plain squares: ``(log(b / a) - mu) / sig`` and, with ``stem``, the stem angle's
-    offset from ``theta0`` (modulo pi) over ``tilt_sigma``. ``ok`` is False where a step was
-    singular or the solution is not finite."""
+    offset from ``theta0`` (modulo pi) over ``tilt_sigma``. Where ``c_sigma`` is finite the
+    centre's offset from ``c_prior`` (2,) over it (tangent units) is a prior too, with a
+    soft-L1 loss of scale ``c_f`` (in sigmas; inf for a plain square) on its length. ``ok`` is
+    False where a step was singular or the solution is not finite."""
     m = pts.shape[0]
-    n_res = m + (2 if stem else 1)
+    n_stem = 1 if stem else 0
+    n_c = 2 if np.isfinite(c_sigma) else 0
+    n_res = m + 1 + n_stem + n_c
     jac = np.zeros((n_res, 5))
     jac[m, 3] = 1.0 / sig
     if stem:
         jac[m + 1, 4] = 1.0 / tilt_sigma
+    if n_c:
+        jac[m + 1 + n_stem, 0] = 1.0 / c_sigma
+        jac[m + 2 + n_stem, 1] = 1.0 / c_sigma
     r = np.empty(n_res)
 
     def residuals(x, jac_out):
@@ -246,6 +261,9 @@ def _ellipse_map(pts, x0, scale, mu, sig, stem, theta0, tilt_sigma, f_scale, max
         if stem:
             d = x[4] - theta0
             r[m + 1] = (d - math.pi * np.round(d / math.pi)) / tilt_sigma
+        if n_c:
+            r[m + 1 + n_stem] = (x[0] - c_prior[0]) / c_sigma
+            r[m + 2 + n_stem] = (x[1] - c_prior[1]) / c_sigma
 
     def cost():
         total = 0.0
@@ -253,8 +271,11 @@ def _ellipse_map(pts, x0, scale, mu, sig, stem, theta0, tilt_sigma, f_scale, max
             d = r[i] / f_scale
             total += math.sqrt(1 + d * d) - 1
         total *= 2 * f_scale**2
-        for i in range(m, n_res):
+        for i in range(m, m + 1 + n_stem):
             total += r[i] ** 2
+        if n_c:
+            d2 = r[m + 1 + n_stem] ** 2 + r[m + 2 + n_stem] ** 2
+            total += 2 * c_f**2 * (math.sqrt(1 + d2 / c_f**2) - 1) if np.isfinite(c_f) else d2
         return total
 
     no_jac = np.zeros((0, 5))
@@ -268,8 +289,14 @@ def _ellipse_map(pts, x0, scale, mu, sig, stem, theta0, tilt_sigma, f_scale, max
         residuals(x, jac)  # (the steps tried below overwrite r, after it is used here)
         a[:] = 0.0
         g[:] = 0.0
+        w_c = 1.0
+        if n_c and np.isfinite(c_f):
+            d2 = (r[m + 1 + n_stem] ** 2 + r[m + 2 + n_stem] ** 2) / c_f**2
+            w_c = 1.0 / math.sqrt(1.0 + d2)
         for i in range(n_res):
             w = 1.0 / math.sqrt(1.0 + (r[i] / f_scale) ** 2) if i < m else 1.0
+            if i >= m + 1 + n_stem:
+                w = w_c
             for j in range(5):
                 wj = w * jac[i, j]
                 g[j] += wj * r[i]
@@ -313,6 +340,7 @@ def _fit_fruit_ellipse(
     tilt_sigma: float,
     inner_trim_px: float,
     start: np.ndarray | None = None,
+    center_prior: tuple[np.ndarray, float] | None = None,
 ) -> tuple[np.ndarray, float, float] | None:
     """MAP ellipse of (M, 2) centre-view outline points: (centre (2,), half-width across the
     stem, half-height along it), tangent units; None if the fit fails. ``start`` (M,) bool:
@@ -342,11 +370,28 @@ def _fit_fruit_ellipse(
     xy = np.ascontiguousarray(xy, dtype=float)
     no_jac = np.zeros((0, 5))
 
+    c_prior, c_sigma = np.zeros(2), math.inf
+    if center_prior is not None:
+        q = rot @ np.asarray(center_prior[0], float)
+        if q[2] > 0:
+            c_prior, c_sigma = q[:2] / q[2], float(center_prior[1])
     pts = xy if start is None else xy[start]
     x = np.array([c0[0], c0[1], math.log(r0), mu, theta0])
     for _ in range(3):
         x, ok = _ellipse_map(
-            pts, x, scale, mu, sig, stem_up is not None, theta0, tilt_sigma, 2.0, 40
+            pts,
+            x,
+            scale,
+            mu,
+            sig,
+            stem_up is not None,
+            theta0,
+            tilt_sigma,
+            2.0,
+            40,
+            c_prior,
+            c_sigma,
+            CENTER_PRIOR_SOFT,
         )
         if not ok:
             return None
@@ -583,6 +628,7 @@ def fit_silhouette(
     aspect_prior: tuple[float, float] = APPLE_ASPECT_PRIOR,
     tilt_sigma: float = 0.35,
     color: np.ndarray | None = None,
+    center_prior: tuple[np.ndarray, float] | None = None,
 ) -> SilhouetteFit:
     """Fit the cone tangent to one fruit from the free edges of its mask.
 
@@ -591,6 +637,9 @@ def fit_silhouette(
         intrinsics: the colour camera's (the mask's pixels).
         depth_m: (H, W) registered depth in metres, to tell occluded edges from free ones.
         occupied: (H, W) bool, pixels of other fruits.
+        min_free_fraction, min_free_px: the free share of the contour and the free pixels
+            needed to fit; with ``center_prior`` only ``min_free_px``, which is then enough for
+            the ellipse too (else 20).
         inner_trim_px: free-edge pixels farther than this (or 2.5 robust sigmas) inside the
             fitted circle are taken as misclassified occluded edges and left out.
         stem_up: (3,) camera-frame direction the fruits' stem axes lean towards (default: image
@@ -599,6 +648,11 @@ def fit_silhouette(
         tilt_sigma: radians, prior spread of the outline's stem direction about ``stem_up``.
         color: (H, W, 3) uint8 RGB of the same image: free edge points are moved onto its
             colour edge (:func:`snap_to_edges`), correcting masks that stop short of the limb.
+        center_prior: ``(direction (3,) unit vector, sigma)``: a Gaussian prior on the
+            ellipse's centre, the ray through the fruit's centre (from its depth points), with
+            standard error ``sigma`` in tangent units (metres across per metre of distance). An
+            outline hidden on one side fixes its width only together with its centre; the
+            prior separates the two, and a short free arc then still gives the width.
 
     The outline is also fitted with an ellipse whose minor axis is the stem direction (a fruit
     seen from the side is a spheroid's outline, its width across the stem the maximum
@@ -620,6 +674,9 @@ def fit_silhouette(
     cnt, free, normal = _free_edges(mask, depth_m, f_px=f_px, occupied=occupied, probe_px=(2, 3, 4))
     n_free = np.count_nonzero(free)
     frac = n_free / max(len(cnt), 1)
+    if center_prior is not None:
+        # The centre known, a short free arc still gives the radius.
+        min_free_fraction = 0.0
     if n_free < min_free_px or frac < min_free_fraction:
         raise FitError(
             f"silhouette: only {n_free} of {len(cnt)} edge pixels are free ({frac:.0%}); "
@@ -644,7 +701,8 @@ def fit_silhouette(
     # Remove the half-pixel inward bias of contour pixels (in tangent units: pixels / f).
     tan_r = r + bias
     tan_axes = np.array([tan_r, tan_r])
-    if n_free >= 20 and (stem_up is not None or frac >= ellipse_min_free_fraction):
+    ellipse_min_px = 20 if center_prior is None else min_free_px
+    if n_free >= ellipse_min_px and (stem_up is not None or frac >= ellipse_min_free_fraction):
         # The ellipse trims its own inner points: a flattened fruit's flanks lie inside the
         # circle through its sides without being misread edges.
         ell = _fit_fruit_ellipse(
@@ -658,11 +716,14 @@ def fit_silhouette(
             tilt_sigma=tilt_sigma,
             inner_trim_px=inner_trim_px,
             start=use,
+            center_prior=center_prior,
         )
         if ell is not None:
             ec, a, b = ell
             a, b = a + bias, b + bias
-            if 0.5 * tan_r < min(a, b) and max(a, b) < 2.0 * tan_r:
+            # Without a centre prior the ellipse must roughly agree with the circle (a short arc
+            # leaves it loose); with one it is the better fit of the two.
+            if center_prior is not None or (0.5 * tan_r < min(a, b) and max(a, b) < 2.0 * tan_r):
                 tan_axes = np.array([a, b])
                 # The ellipse's centre is the fruit's: the circle through a flattened fruit's
                 # limb points sits off it towards the arcs it keeps.

@@ -45,6 +45,9 @@ MISFIT_RATIO = 0.5
 # (fattening, flying pixels) are systematic (on the D435 set its centre was 4.8 mm off
 # laterally, stated 0.5 mm; the outline's 1.4 mm).
 SPHERE_LATERAL_RMSE = 1.0
+# The outline's centre is fitted under a prior at the sphere's centre, uncertain by this many
+# times the sphere's lateral error (0.5-1.5 tried on the benchmark and the held-out set).
+CENTER_PRIOR_SCALE = 0.75
 # Nor its radius as better known than this many times that RMS (or ``sphere_floor``): the radius
 # of a cap of noisy, correlated depth is off by more than its covariance says (the D435 set's
 # spheres: 8.5 mm RMS against 3 mm stated; errors over stated uncertainties had RMS 2.5 there,
@@ -429,6 +432,73 @@ def _off_sphere(mask, depth, fx, fy, cx, cy, c, r, limit):
     return out if any_off else None
 
 
+def _sphere_lateral_se(sph: SphereFit, cfg: SizingConfig) -> np.ndarray:
+    """(2,) standard errors (metres) of a sphere's centre across its viewing ray, camera x and
+    y: its fit's, with a floor of half ``sphere_floor`` or ``SPHERE_LATERAL_RMSE`` times its
+    residual RMS."""
+    floor = max(0.5 * cfg.sphere_floor, SPHERE_LATERAL_RMSE * float(sph.rmse))
+    return np.hypot(np.asarray(sph.center_std, float)[:2], floor)
+
+
+def _silhouette(
+    mask, depth_m, intrinsics, points, occupied, color, cfg, sph
+) -> SilhouetteFit | None:
+    """The fruit's outline (:func:`pomona.silhouette.fit_silhouette`), None where too little of
+    it is free. With a sphere ``sph`` on points that are one surface (:func:`_one_surface`, of
+    the fruit's (N, 3) ``points``), its centre's direction is a prior on the outline's centre
+    (a sphere's tangent cone has its axis through the centre), uncertain by the sphere's lateral
+    error times ``CENTER_PRIOR_SCALE``: an outline half hidden leaves its centre and radius
+    loosely fixed along the hidden side, the fruit's depth points do not."""
+    prior = None
+    if sph is not None and _one_surface(points, cfg):
+        c = np.asarray(sph.center, float)
+        dist = float(np.linalg.norm(c))
+        sigma = CENTER_PRIOR_SCALE * float(np.max(_sphere_lateral_se(sph, cfg))) / dist
+        prior = (c / dist, sigma)
+    try:
+        return fit_silhouette(
+            mask,
+            intrinsics,
+            depth_m,
+            occupied=occupied,
+            color=color if cfg.snap_edges else None,
+            center_prior=prior,
+        )
+    except PomonaError as exc:
+        log.debug("silhouette fit failed: %s", exc)
+        return None
+
+
+def _usable_silhouette(
+    mask, depth_m, intrinsics, points, occupied, color, cfg, sph
+) -> SilhouetteFit | None:
+    """The outline (:func:`_silhouette`) where it can be a fruit's, else None."""
+    if not cfg.use_silhouette:
+        return None
+    sil = _silhouette(mask, depth_m, intrinsics, points, occupied, color, cfg, sph)
+    if (
+        sil is not None
+        and sph is not None
+        and _implausible_aspect(sil)
+        and _one_surface(points, cfg)
+    ):
+        # An outline no fruit has (its free edges run along a neighbour or a leaf the mask ran
+        # onto) would place the fruit a centimetre or more off: the depth sizes it (where the
+        # depth is one surface; else the outline is all there is to place the fruit by).
+        log.debug("silhouette rejected: aspect %.2f", sil.tan_axes[1] / sil.tan_axes[0])
+        return None
+    if sil is not None and sil.visible_fraction < 0.5 * sil.free_fraction:
+        # Most of the outline is free, yet the fit says most of the fruit is hidden: the free
+        # edges are not a fruit's limb (a fruit cut by the image border, a wrong mask).
+        log.debug(
+            "silhouette rejected: visible %.2f < half the free fraction %.2f",
+            sil.visible_fraction,
+            sil.free_fraction,
+        )
+        return None
+    return sil
+
+
 def _sphere_radius_se(sph: SphereFit, cfg: SizingConfig) -> float:
     """A sphere's radius standard error, metres: its fit's, with a systematic floor of
     ``sphere_floor`` or ``SPHERE_RADIUS_RMSE`` times its residual RMS on noisier depth."""
@@ -451,9 +521,9 @@ def _fuse(o: _Outline, sph: SphereFit, sil: SilhouetteFit, cfg: SizingConfig):
     # (SPHERE_LATERAL_RMSE); an outline only partly free is not quite a circle's, so its centre
     # carries a shape error growing with the hidden part.
     c_sph = sph.center + (r_f - sph.radius) * sph.center / np.linalg.norm(sph.center)
-    floor = np.array([0.5, 0.5, 1.0]) * cfg.sphere_floor
-    floor[:2] = np.maximum(floor[:2], SPHERE_LATERAL_RMSE * float(sph.rmse))
-    v_sph = np.hypot(np.asarray(sph.center_std, float), floor) ** 2
+    v_sph = np.empty(3)
+    v_sph[:2] = _sphere_lateral_se(sph, cfg) ** 2
+    v_sph[2] = math.hypot(float(sph.center_std[2]), cfg.sphere_floor) ** 2
     lateral = float(np.linalg.norm(center)) * sil.tan_center_std + FUSION_LATERAL_SHAPE * r_f * (
         1.0 - sil.free_fraction
     )
@@ -495,38 +565,7 @@ def measure_fruit_rgbd(
         # The outline is the colour mask's: regions of it whose depth is off the fruit's sphere
         # (a neighbour or background the mask ran onto) would read the fruit large.
         mask = trim_to_sphere(mask, depth_m, intrinsics, sph)
-    sil = None
-    if cfg.use_silhouette:
-        try:
-            sil = fit_silhouette(
-                mask,
-                intrinsics,
-                depth_m,
-                occupied=occupied,
-                color=color if cfg.snap_edges else None,
-            )
-        except PomonaError as exc:
-            log.debug("silhouette fit failed: %s", exc)
-    if (
-        sil is not None
-        and sph is not None
-        and _implausible_aspect(sil)
-        and _one_surface(points, cfg)
-    ):
-        # An outline no fruit has (its free edges run along a neighbour or a leaf the mask ran
-        # onto) would place the fruit a centimetre or more off: the depth sizes it (where the
-        # depth is one surface; else the outline is all there is to place the fruit by).
-        log.debug("silhouette rejected: aspect %.2f", sil.tan_axes[1] / sil.tan_axes[0])
-        sil = None
-    if sil is not None and sil.visible_fraction < 0.5 * sil.free_fraction:
-        # Most of the outline is free, yet the fit says most of the fruit is hidden: the free
-        # edges are not a fruit's limb (a fruit cut by the image border, a wrong mask).
-        log.debug(
-            "silhouette rejected: visible %.2f < half the free fraction %.2f",
-            sil.visible_fraction,
-            sil.free_fraction,
-        )
-        sil = None
+    sil = _usable_silhouette(mask, depth_m, intrinsics, points, occupied, color, cfg, sph)
     outline = _outline_reading(sil, mask, depth_m, intrinsics, cfg) if sil is not None else None
     if outline is None and sil is not None and not _one_surface(points, cfg):
         # No interior depth, and the mask's points scatter over more than a fruit's depth (a dark
