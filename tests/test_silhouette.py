@@ -146,9 +146,11 @@ def test_centre_prior_fixes_the_width_of_an_outline_hidden_at_the_side():
 
     free = fit_silhouette(mask, CAM, depth)
     assert 0.4 < free.free_fraction < 0.8
+    assert not free.centred
     assert width_error(free) < -0.005
     centred = fit_silhouette(mask, CAM, depth, center_prior=(np.array([0.0, 0.0, 1.0]), 0.001))
     assert abs(width_error(centred)) < 0.001
+    assert centred.centred
     np.testing.assert_allclose(centred.axis, [0.0, 0.0, 1.0], atol=1.5e-3)
     # A prior too loose to say anything leaves the fit as it was.
     loose = fit_silhouette(mask, CAM, depth, center_prior=(np.array([0.0, 0.0, 1.0]), 10.0))

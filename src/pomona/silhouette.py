@@ -64,6 +64,8 @@ class SilhouetteFit:
             two coordinates in the centre view), likewise.
         mask_area_px: pixels in the mask.
         full_area_px: pixels the whole silhouette would cover (from the fit).
+        centred: whether the ellipse was fitted under a ``center_prior`` (its centre then holds
+            that prior's information too).
     """
 
     axis: np.ndarray
@@ -77,6 +79,7 @@ class SilhouetteFit:
     tan_center_std: float
     mask_area_px: int
     full_area_px: float
+    centred: bool = False
 
     @property
     def visible_fraction(self) -> float:
@@ -701,6 +704,7 @@ def fit_silhouette(
     # Remove the half-pixel inward bias of contour pixels (in tangent units: pixels / f).
     tan_r = r + bias
     tan_axes = np.array([tan_r, tan_r])
+    centred = False
     ellipse_min_px = 20 if center_prior is None else min_free_px
     if n_free >= ellipse_min_px and (stem_up is not None or frac >= ellipse_min_free_fraction):
         # The ellipse trims its own inner points: a flattened fruit's flanks lie inside the
@@ -725,6 +729,7 @@ def fit_silhouette(
             # leaves it loose); with one it is the better fit of the two.
             if center_prior is not None or (0.5 * tan_r < min(a, b) and max(a, b) < 2.0 * tan_r):
                 tan_axes = np.array([a, b])
+                centred = center_prior is not None
                 # The ellipse's centre is the fruit's: the circle through a flattened fruit's
                 # limb points sits off it towards the arcs it keeps.
                 new = rot.T @ np.array([ec[0], ec[1], 1.0])
@@ -746,6 +751,7 @@ def fit_silhouette(
         tan_center_std=float(c_std),
         mask_area_px=mask_area,
         full_area_px=float(full_area),
+        centred=centred,
     )
 
 

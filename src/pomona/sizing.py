@@ -45,14 +45,18 @@ MISFIT_RATIO = 0.5
 # (fattening, flying pixels) are systematic (on the D435 set its centre was 4.8 mm off
 # laterally, stated 0.5 mm; the outline's 1.4 mm).
 SPHERE_LATERAL_RMSE = 1.0
-# The outline's centre is fitted under a prior at the sphere's centre, uncertain by this many
-# times the sphere's lateral error (0.5-1.5 tried on the benchmark and the held-out set).
-CENTER_PRIOR_SCALE = 0.75
 # Nor its radius as better known than this many times that RMS (or ``sphere_floor``): the radius
 # of a cap of noisy, correlated depth is off by more than its covariance says (the D435 set's
 # spheres: 8.5 mm RMS against 3 mm stated; errors over stated uncertainties had RMS 2.5 there,
 # 1.0 on the Kinect v2 sets). 1.5-4 tried on the benchmark and the held-out set: 2 best on both.
 SPHERE_RADIUS_RMSE = 2.0
+# The outline's centre is fitted under a prior at the sphere's centre, uncertain by this many
+# times the sphere's lateral error (0.5-1.5 tried on the benchmark and the held-out set).
+CENTER_PRIOR_SCALE = 0.75
+# Where the outline was fitted under that prior, its centre already holds the sphere's; weighed
+# against it again, the sphere's lateral error counts this many times larger (1.4 / 2 / 2.8 and no
+# second weighing tried on the benchmark and the held-out set, colour and true masks: 2-2.8 best).
+CENTRED_LATERAL_FACTOR = 2.0
 
 # An outline whose height / width is this many prior sigmas from a fruit's is not one (a mask
 # run onto a neighbour; 2.5-4 tried on the benchmark and the held-out set: 3 best on both).
@@ -523,6 +527,10 @@ def _fuse(o: _Outline, sph: SphereFit, sil: SilhouetteFit, cfg: SizingConfig):
     c_sph = sph.center + (r_f - sph.radius) * sph.center / np.linalg.norm(sph.center)
     v_sph = np.empty(3)
     v_sph[:2] = _sphere_lateral_se(sph, cfg) ** 2
+    if sil.centred:
+        # The outline's centre was fitted under the sphere's: count that witness once more
+        # only in part (CENTRED_LATERAL_FACTOR).
+        v_sph[:2] *= CENTRED_LATERAL_FACTOR**2
     v_sph[2] = math.hypot(float(sph.center_std[2]), cfg.sphere_floor) ** 2
     lateral = float(np.linalg.norm(center)) * sil.tan_center_std + FUSION_LATERAL_SHAPE * r_f * (
         1.0 - sil.free_fraction
