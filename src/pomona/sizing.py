@@ -457,8 +457,9 @@ def _silhouette(
     if sph is not None and _one_surface(points, cfg):
         c = np.asarray(sph.center, float)
         dist = float(np.linalg.norm(c))
-        sigma = CENTER_PRIOR_SCALE * float(np.max(_sphere_lateral_se(sph, cfg))) / dist
-        prior = (c / dist, sigma)
+        if np.isfinite(dist) and dist > 0:
+            sigma = CENTER_PRIOR_SCALE * float(np.max(_sphere_lateral_se(sph, cfg))) / dist
+            prior = (c / dist, sigma)
     try:
         return fit_silhouette(
             mask,
