@@ -351,8 +351,9 @@ def _fit_fruit_ellipse(
 
     Parameters ``(cx, cy, log a, log(b / a), theta)``: ``a`` across the stem, ``b`` along it,
     ``theta`` the stem direction's angle. Residuals are first-order orthogonal distances in
-    units of the edge noise, with a soft-L1 loss; the priors are Gaussian on ``log(b / a)`` and
-    (with ``stem_up``) on ``theta`` about the projected ``stem_up`` (:func:`_ellipse_map`).
+    units of the edge noise, with a soft-L1 loss; the priors are Gaussian on ``log(b / a)``,
+    (with ``stem_up``) on ``theta`` about the projected ``stem_up`` and (with ``center_prior``,
+    ``(direction (3,), sigma)`` as in :func:`fit_silhouette`) on the centre (:func:`_ellipse_map`).
     """
     mu, sig = aspect_prior
     theta0 = 0.0
@@ -651,9 +652,10 @@ def fit_silhouette(
         tilt_sigma: radians, prior spread of the outline's stem direction about ``stem_up``.
         color: (H, W, 3) uint8 RGB of the same image: free edge points are moved onto its
             colour edge (:func:`snap_to_edges`), correcting masks that stop short of the limb.
-        center_prior: ``(direction (3,) unit vector, sigma)``: a Gaussian prior on the
-            ellipse's centre, the ray through the fruit's centre (from its depth points), with
-            standard error ``sigma`` in tangent units (metres across per metre of distance). An
+        center_prior: ``(direction (3,) unit vector, sigma)``: a prior on the ellipse's
+            centre, the ray through the fruit's centre (from its depth points), with standard
+            error ``sigma`` in tangent units (metres across per metre of distance); Gaussian
+            near it, soft-L1 beyond ``CENTER_PRIOR_SOFT`` sigmas. An
             outline hidden on one side fixes its width only together with its centre; the
             prior separates the two, and a short free arc then still gives the width.
 

@@ -444,24 +444,28 @@ def _sphere_lateral_se(sph: SphereFit, cfg: SizingConfig) -> np.ndarray:
     return np.hypot(np.asarray(sph.center_std, float)[:2], floor)
 
 
-def _silhouette(
-    mask, depth_m, intrinsics, points, occupied, color, cfg, sph
+def _usable_silhouette(
+    mask, depth_m, intrinsics, occupied, color, cfg, sph, one_surface
 ) -> SilhouetteFit | None:
-    """The fruit's outline (:func:`pomona.silhouette.fit_silhouette`), None where too little of
-    it is free. With a sphere ``sph`` on points that are one surface (:func:`_one_surface`, of
-    the fruit's (N, 3) ``points``), its centre's direction is a prior on the outline's centre
-    (a sphere's tangent cone has its axis through the centre), uncertain by the sphere's lateral
-    error times ``CENTER_PRIOR_SCALE``: an outline half hidden leaves its centre and radius
-    loosely fixed along the hidden side, the fruit's depth points do not."""
+    """The fruit's outline (:func:`pomona.silhouette.fit_silhouette`) where it can be a fruit's,
+    else None (too little of it free, or see below).
+
+    With a sphere ``sph`` on points that are one surface (``one_surface``, see
+    :func:`_one_surface`), its centre's direction is a prior on the outline's centre (a sphere's
+    tangent cone has its axis through the centre), uncertain by the sphere's lateral error times
+    ``CENTER_PRIOR_SCALE``: an outline half hidden leaves its centre and radius loosely fixed
+    along the hidden side, the fruit's depth points do not."""
+    if not cfg.use_silhouette:
+        return None
     prior = None
-    if sph is not None and _one_surface(points, cfg):
+    if sph is not None and one_surface:
         c = np.asarray(sph.center, float)
         dist = float(np.linalg.norm(c))
         if np.isfinite(dist) and dist > 0:
             sigma = CENTER_PRIOR_SCALE * float(np.max(_sphere_lateral_se(sph, cfg))) / dist
             prior = (c / dist, sigma)
     try:
-        return fit_silhouette(
+        sil = fit_silhouette(
             mask,
             intrinsics,
             depth_m,
@@ -472,27 +476,13 @@ def _silhouette(
     except PomonaError as exc:
         log.debug("silhouette fit failed: %s", exc)
         return None
-
-
-def _usable_silhouette(
-    mask, depth_m, intrinsics, points, occupied, color, cfg, sph
-) -> SilhouetteFit | None:
-    """The outline (:func:`_silhouette`) where it can be a fruit's, else None."""
-    if not cfg.use_silhouette:
-        return None
-    sil = _silhouette(mask, depth_m, intrinsics, points, occupied, color, cfg, sph)
-    if (
-        sil is not None
-        and sph is not None
-        and _implausible_aspect(sil)
-        and _one_surface(points, cfg)
-    ):
+    if sph is not None and one_surface and _implausible_aspect(sil):
         # An outline no fruit has (its free edges run along a neighbour or a leaf the mask ran
         # onto) would place the fruit a centimetre or more off: the depth sizes it (where the
         # depth is one surface; else the outline is all there is to place the fruit by).
         log.debug("silhouette rejected: aspect %.2f", sil.tan_axes[1] / sil.tan_axes[0])
         return None
-    if sil is not None and sil.visible_fraction < 0.5 * sil.free_fraction:
+    if sil.visible_fraction < 0.5 * sil.free_fraction:
         # Most of the outline is free, yet the fit says most of the fruit is hidden: the free
         # edges are not a fruit's limb (a fruit cut by the image border, a wrong mask).
         log.debug(
@@ -574,9 +564,10 @@ def measure_fruit_rgbd(
         # The outline is the colour mask's: regions of it whose depth is off the fruit's sphere
         # (a neighbour or background the mask ran onto) would read the fruit large.
         mask = trim_to_sphere(mask, depth_m, intrinsics, sph)
-    sil = _usable_silhouette(mask, depth_m, intrinsics, points, occupied, color, cfg, sph)
+    one_surface = _one_surface(points, cfg)
+    sil = _usable_silhouette(mask, depth_m, intrinsics, occupied, color, cfg, sph, one_surface)
     outline = _outline_reading(sil, mask, depth_m, intrinsics, cfg) if sil is not None else None
-    if outline is None and sil is not None and not _one_surface(points, cfg):
+    if outline is None and sil is not None and not one_surface:
         # No interior depth, and the mask's points scatter over more than a fruit's depth (a dark
         # fruit's missing returns, with background and flying pixels in them): placed by the
         # median of those points it would be metres off. The outline alone locates it.
