@@ -128,6 +128,16 @@ def test_outline_snapped_to_colour_edges_recovers_a_shrunk_mask():
         fit_silhouette(fruit, CAM, depth, color=color[:10])
     with pytest.raises(InputError, match="occupied"):
         fit_silhouette(fruit, CAM, depth, occupied=np.zeros((10, 10), bool))
+    for bad in (
+        (np.array([0.0, 0.0, -1.0]), 0.001),
+        (np.array([np.nan, 0, 1]), 0.001),
+        ([0, 1], 0.1),
+    ):
+        with pytest.raises(InputError, match="direction"):
+            fit_silhouette(fruit, CAM, depth, center_prior=bad)
+    for sigma in (0.0, -1.0, float("nan")):
+        with pytest.raises(InputError, match="sigma"):
+            fit_silhouette(fruit, CAM, depth, center_prior=(np.array([0.0, 0.0, 1.0]), sigma))
 
 
 def test_centre_prior_fixes_the_width_of_an_outline_hidden_at_the_side():

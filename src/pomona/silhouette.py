@@ -675,6 +675,16 @@ def fit_silhouette(
         raise InputError(f"silhouette: depth {np.shape(depth_m)} and mask {mask.shape} differ")
     if color is not None and np.shape(color)[:2] != mask.shape:
         raise InputError(f"silhouette: colour {np.shape(color)} and mask {mask.shape} differ")
+    if center_prior is not None:
+        direction, sigma = np.asarray(center_prior[0], float), float(center_prior[1])
+        if direction.shape != (3,) or not np.isfinite(direction).all() or direction[2] <= 0:
+            raise InputError(
+                f"silhouette: the centre prior's direction must be a 3-vector in front of the "
+                f"camera, got {center_prior[0]!r}"
+            )
+        if not sigma > 0:
+            raise InputError(f"silhouette: the centre prior's sigma must be > 0, got {sigma!r}")
+        center_prior = (direction / np.linalg.norm(direction), sigma)
     f_px = 0.5 * (intrinsics.fx + intrinsics.fy)
     cnt, free, normal = _free_edges(mask, depth_m, f_px=f_px, occupied=occupied, probe_px=(2, 3, 4))
     n_free = np.count_nonzero(free)
