@@ -147,3 +147,99 @@ def test_depth_at_the_edge_of_the_depth_cameras_view_is_not_trusted():
     assert np.all(d[:, cols] == 0)
     inner = np.setdiff1d(np.arange(10, 310), cols)
     assert np.allclose(d[5:-5, inner], 3.0, atol=1e-6)
+
+
+# An iai_kinect2 calibration as its kinect2_calibration writes it (OpenCV YAML; numbers of a
+# real unit's order of magnitude).
+IAI_COLOR = np.array([[1058.9, 0.0, 955.3], [0.0, 1060.2, 538.1], [0.0, 0.0, 1.0]])
+IAI_COLOR_DIST = np.array([[0.049, -0.061, -0.0012, 0.0009, 0.018]])
+IAI_IR = np.array([[365.8, 0.0, 257.2], [0.0, 366.1, 205.9], [0.0, 0.0, 1.0]])
+IAI_IR_DIST = np.array([[0.091, -0.268, 0.0003, -0.0004, 0.094]])
+IAI_ROT = cv2.Rodrigues(np.array([0.002, -0.004, 0.001]))[0]
+IAI_TRANS = np.array([[-0.0521], [0.0004], [0.0012]])
+
+
+def write_iai(folder, trans=IAI_TRANS, shift=-14.0, skip=()):
+    folder.mkdir(parents=True, exist_ok=True)
+    files = {
+        "calib_color.yaml": {"cameraMatrix": IAI_COLOR, "distortionCoefficients": IAI_COLOR_DIST},
+        "calib_ir.yaml": {"cameraMatrix": IAI_IR, "distortionCoefficients": IAI_IR_DIST},
+        "calib_pose.yaml": {"rotation": IAI_ROT, "translation": trans},
+        "calib_depth.yaml": {"depthShift": shift},
+    }
+    for name, nodes in files.items():
+        if name in skip:
+            continue
+        fs = cv2.FileStorage(str(folder / name), cv2.FILE_STORAGE_WRITE)
+        for key, value in nodes.items():
+            fs.write(key, value)
+        fs.release()
+    return folder
+
+
+def test_an_iai_kinect2_calibration_is_a_rig(tmp_path):
+    from pomona.io.rig import read_iai_kinect2
+
+    rig = read_rig(write_iai(tmp_path / "calib"))
+    direct = read_iai_kinect2(tmp_path / "calib")
+    np.testing.assert_array_equal(rig.depth.translation, direct.depth.translation)
+    assert (rig.color.width, rig.color.height, rig.depth.width, rig.depth.height) == (
+        1920, 1080, 512, 424,
+    )  # fmt: skip
+    np.testing.assert_allclose(rig.color.matrix, IAI_COLOR)
+    np.testing.assert_allclose(rig.depth.matrix, IAI_IR)
+    np.testing.assert_allclose(rig.color.distortion[:5], IAI_COLOR_DIST.ravel())
+    np.testing.assert_allclose(rig.depth.distortion[:5], IAI_IR_DIST.ravel())
+    # The same rig written as pomona's JSON reads the same.
+    same = {
+        "color": {"width": 1920, "height": 1080, "fx": 1058.9, "fy": 1060.2, "cx": 955.3,
+                  "cy": 538.1, "distortion": IAI_COLOR_DIST.ravel().tolist()},
+        "depth": {"width": 512, "height": 424, "fx": 365.8, "fy": 366.1, "cx": 257.2,
+                  "cy": 205.9, "distortion": IAI_IR_DIST.ravel().tolist()},
+        "depth_to_color": {"rotation": IAI_ROT.ravel().tolist(),
+                           "translation_m": IAI_TRANS.ravel().tolist()},
+        "depth_offset_m": -0.014,
+    }  # fmt: skip
+    (tmp_path / "rig.json").write_text(json.dumps(same))
+    ref = read_rig(tmp_path / "rig.json")
+    np.testing.assert_allclose(rig.depth.rotation, ref.depth.rotation, atol=1e-12)
+    np.testing.assert_allclose(rig.depth.translation, ref.depth.translation, atol=1e-12)
+    assert rig.depth_offset_m == pytest.approx(-0.014) == ref.depth_offset_m
+    # x_color = R x_ir + t: the IR camera's centre lies at t in the colour frame.
+    centre = rig.depth.rotation.T @ -rig.depth.translation
+    np.testing.assert_allclose(centre, IAI_TRANS.ravel(), atol=1e-12)
+    assert (
+        read_iai_kinect2(write_iai(tmp_path / "noshift", skip=("calib_depth.yaml",))).depth_offset_m
+        == 0
+    )
+
+
+def test_the_depth_shift_is_applied_and_bad_iai_calibrations_are_clear_errors(tmp_path):
+    rig = read_rig(write_iai(tmp_path / "calib", shift=-14.0))
+    raw = tmp_path / "raw"
+    (raw / "color").mkdir(parents=True)
+    (raw / "depth").mkdir()
+    cv2.imwrite(str(raw / "color" / "f.png"), np.full((1080, 1920, 3), 90, np.uint8))
+    cv2.imwrite(str(raw / "depth" / "f.png"), np.full((424, 512), 1200, np.uint16))
+    register_folder(raw, rig, tmp_path / "seq")
+    ref = next(iter(read_rgbd_sequence(tmp_path / "seq"))).load()
+    seen = ref.depth_m[ref.depth_m > 0]
+    assert seen.size > 0.5 * ref.depth_m.size
+    # A wall 1.2 m from the IR camera, 14 mm less after its depth shift, is 1.2 mm farther
+    # from the colour camera (t_z): x_color = R x_ir + t.
+    assert np.median(seen) == pytest.approx(1.2 - 0.014 + 0.0012, abs=0.001)
+
+    with pytest.raises(InputError, match=r"calib_pose\.yaml is missing"):
+        read_rig(write_iai(tmp_path / "a", skip=("calib_pose.yaml",)))
+    with pytest.raises(InputError, match="in metres"):
+        read_rig(write_iai(tmp_path / "b", trans=IAI_TRANS * 1000))
+    with pytest.raises(InputError, match="depth offset"):
+        read_rig(write_iai(tmp_path / "c", shift=-140000.0))
+    bad = write_iai(tmp_path / "d")
+    (bad / "calib_ir.yaml").write_text("%YAML:1.0\ncameraMatrix: [unclosed\n")
+    with pytest.raises(InputError, match=r"calib_ir\.yaml"):
+        read_rig(bad)
+    bad = write_iai(tmp_path / "e")
+    (bad / "calib_color.yaml").write_text("%YAML:1.0\nsomething: 1\n")
+    with pytest.raises(InputError, match="has no cameraMatrix"):
+        read_rig(bad)

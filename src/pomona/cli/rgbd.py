@@ -90,8 +90,10 @@ def register(subparsers) -> None:
         "--rig",
         default=None,
         help="a rig calibration JSON (both cameras' matrices and OpenCV distortion, the depth "
-        "camera's pose; see pomona.io.rig): SEQ then holds raw colour and depth, each in its own "
-        "camera's geometry, registered into OUT/recording/ first",
+        "camera's pose; see pomona.io.rig) or a Kinect v2's iai_kinect2 calibration folder "
+        "(calib_color.yaml, calib_ir.yaml, calib_pose.yaml, calib_depth.yaml): SEQ then holds "
+        "raw colour and depth, each in its own camera's geometry, registered into "
+        "OUT/recording/ first",
     )
     p.add_argument(
         "--every",
