@@ -207,9 +207,10 @@ def read_iai_kinect2(folder: str | Path) -> Rig:
     YAML, one serial number's folder): ``calib_color.yaml`` and ``calib_ir.yaml`` (each
     ``cameraMatrix``, ``distortionCoefficients``), ``calib_pose.yaml`` (``rotation``,
     ``translation``: ``x_color = R x_ir + t``, metres, as its bridge registers depth) and, if
-    there, ``calib_depth.yaml`` (``depthShift``, millimetres added to every raw depth). Raw
-    depth in millimetres; images 1920x1080 and 512x424 (the bridge's ``hd`` colour and the IR
-    camera's depth, which ``pomona rgbd RAW --rig FOLDER`` then expects)."""
+    there, ``calib_depth.yaml`` (``depthShift``, millimetres added to every raw depth). The
+    frames to register are the bridge's ``hd/image_color`` (1920x1080) and ``sd/image_depth``
+    (512x424, millimetres), not their ``_rect`` versions: the bridge adds the depth shift only to
+    its rectified and registered depth, so here it is added to the raw depth."""
     folder = Path(folder)
     color = _iai_camera(folder / "calib_color.yaml", KINECT2_COLOR_SIZE, "color")
     ir = _iai_camera(folder / "calib_ir.yaml", KINECT2_IR_SIZE, "depth")
