@@ -22,6 +22,7 @@ import numpy as np
 
 from pomona._rng import RngLike, as_rng
 from pomona.camera import CameraIntrinsics
+from pomona.depth_noise import noise_sigma, second_differences
 from pomona.errors import PomonaError
 from pomona.frustum import frustum_points
 from pomona.grow import ab_channels, grow_masks
@@ -76,6 +77,11 @@ class RGBDConfig:
             fruit of its own when its area at its depth is at least this share of the smallest
             prior fruit's disc (0: never; see :func:`pomona.separate.leftovers`).
         sizing: the sizing stage's options.
+        inlier_noise_sigmas: the measuring spheres' RANSAC inlier distance is at least this
+            many times the frame's depth noise, measured on its instances
+            (:mod:`pomona.depth_noise`; ``sizing.ransac_max_distance`` suits time-of-flight
+            depth, stereo depth is several times noisier; 2-5 tried on the benchmark and the
+            held-out set, 3 best); 0: always ``sizing.ransac_max_distance``.
         duplicate_fraction: two fruits closer than this fraction of the sum of their radii are
             one fruit seen through two instances.
     """
@@ -101,6 +107,7 @@ class RGBDConfig:
     split_min_fraction: float = 0.25
     leftover_fraction: float = 1.0
     sizing: SizingConfig = field(default_factory=SizingConfig)
+    inlier_noise_sigmas: float = 3.0
     duplicate_fraction: float = 0.5
 
 
@@ -165,6 +172,8 @@ class FrameResult:
     ``n_instances``: the 2D instances the segmenter gave; ``n_no_depth``: those of them with too
     few depth readings to be located (outside the depth camera's field of view, which on an
     Azure Kinect is narrower than the colour camera's, or in a hole of the depth image).
+    ``depth_noise``: the depth noise's standard deviation measured on the instances, metres
+    (None where too little depth was valid).
     """
 
     name: str
@@ -172,6 +181,7 @@ class FrameResult:
     timings: dict
     n_instances: int
     n_no_depth: int = 0
+    depth_noise: float | None = None
 
 
 _WINDOW_MARGIN_PX = 8
@@ -289,6 +299,30 @@ def _box_in(mask: np.ndarray, win: tuple[int, int, int, int]) -> np.ndarray:
     return np.array([x0, y0, x1, y1], dtype=np.float64)
 
 
+def _depth_noise(depth: np.ndarray, instances: list[Instance]) -> float | None:
+    """The depth noise's standard deviation (metres) on the instances' pixels (their windows'
+    second differences pooled, :mod:`pomona.depth_noise`), or None where too few are valid."""
+    if not instances:
+        return None
+    samples = []
+    for inst in instances:
+        win = _instance_window(inst, 0)
+        samples.append(second_differences(_view(depth, win), _view(inst.mask, win)))
+    return noise_sigma(np.concatenate(samples))
+
+
+def _fit_sizing(cfg: RGBDConfig, noise: float | None) -> SizingConfig:
+    """The sizing options the frame's fruits are measured with: ``cfg.sizing``, its spheres'
+    inlier distance raised to ``inlier_noise_sigmas`` times the depth ``noise`` where that is
+    more. (Only the measurement's: the mask growing and sphere splits keep the tighter one,
+    which keeps leaves and neighbours out of the masks; on the benchmark a wider one there
+    made the stereo set's masks, and so its sizes, worse.)"""
+    wide = cfg.inlier_noise_sigmas * noise if noise is not None else 0.0
+    if wide <= cfg.sizing.ransac_max_distance:
+        return cfg.sizing
+    return dataclasses.replace(cfg.sizing, ransac_max_distance=wide)
+
+
 def process_frame(
     color: np.ndarray,
     depth_m: np.ndarray,
@@ -317,6 +351,8 @@ def process_frame(
     t0 = time.perf_counter()
     instances = [i for i in seg.segment(color, depth) if i.area >= cfg.min_mask_px]
     t["segment"] = time.perf_counter() - t0
+    noise = _depth_noise(depth, instances)
+    sizing = _fit_sizing(cfg, noise)
 
     # Each instance is processed in a window around it (its box and a margin for the edge
     # probes) with the window's camera: the same 3D points, a fraction of the pixels.
@@ -368,7 +404,7 @@ def process_frame(
                 pts,
                 occupied=(others > 0) & (others != k),
                 color=_view(color, win),
-                config=cfg.sizing,
+                config=sizing,
                 rng=rng,
             )
         except PomonaError as exc:
@@ -387,7 +423,7 @@ def process_frame(
     shrunk = state_disagreement(shrunk)
     fruits = [dataclasses.replace(f, estimate=e) for f, e in zip(fruits, shrunk, strict=True)]
     t["fit"] = time.perf_counter() - t0
-    return FrameResult(name, tuple(fruits), t, len(instances), n_no_depth)
+    return FrameResult(name, tuple(fruits), t, len(instances), n_no_depth, noise)
 
 
 # --- sequences -------------------------------------------------------------------------------

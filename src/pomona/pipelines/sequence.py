@@ -157,6 +157,9 @@ def _run_frame(
                 "fruits": recs,
                 "instances": result.n_instances,
                 "instances_without_depth": result.n_no_depth,
+                "depth_noise_mm": (
+                    None if result.depth_noise is None else 1000.0 * result.depth_noise
+                ),
                 "timings": result.timings,
             }
         ),
