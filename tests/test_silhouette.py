@@ -190,3 +190,26 @@ def test_a_wrong_centre_prior_does_not_drag_a_free_outline():
     assert np.linalg.norm(s.axis[:2] / s.axis[2]) < 0.0003  # a plain square prior: 0.5 mm
     t = s.tan_axes[0]
     assert abs(2 * t / math.sqrt(1 + t * t) - 2 * a) < 0.0012
+
+
+def test_a_bulge_onto_a_neighbour_behind_is_left_out():
+    # Where a fruit touches one behind it, a colour mask runs a few pixels onto the neighbour:
+    # a bump of free edge outside the limb (here 4 px over 30 degrees of the outline). The
+    # ellipse leaves out free points as far outside it as it leaves out those inside: the width
+    # stays within 2 % (without the outer trim it read 11 % wide).
+    import cv2
+
+    fruit, behind = ((0.0, 0.0, 1.2), 0.04), ((0.066, 0.03, 1.235), 0.04)
+    ids, depth = render_spheres([fruit, behind])
+    mask = ids == 1
+    u0, v0 = CAM.project_point(np.array(fruit[0]))
+    vv, uu = np.mgrid[0 : mask.shape[0], 0 : mask.shape[1]]
+    toward = np.degrees(np.arctan2(vv - v0, uu - u0) - math.atan2(0.03, 0.066))
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))
+    near = cv2.dilate(mask.astype(np.uint8), disc).astype(bool)
+    bulge = near & (ids == 2) & (np.abs(toward) < 15)
+    assert bulge.sum() >= 25
+    s = fit_silhouette(mask | bulge, CAM, depth)
+    assert s.free_fraction > 0.95
+    true_tan = 0.04 / math.sqrt(1.2**2 - 0.04**2)
+    np.testing.assert_allclose(s.tan_axes, true_tan, rtol=0.02)

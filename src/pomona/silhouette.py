@@ -399,13 +399,14 @@ def _fit_fruit_ellipse(
         )
         if not ok:
             return None
-        # As for the circle, edges misread as free lie inside the outline: refit on the free
-        # points that are not well inside this ellipse (which re-admits a flattened fruit's
-        # flanks that lie inside the circle through its sides).
+        # As for the circle, edges misread as free lie inside the outline; and pixels of a
+        # neighbour behind that the mask ran onto (where the two meet), or a pomegranate's
+        # crown, outside it: refit on the free points near this ellipse on either side (which
+        # re-admits a flattened fruit's flanks that lie inside the circle through its sides).
         old = pts
         res = _ellipse_residuals(xy, x, scale, no_jac) * _EDGE_NOISE_PX  # pixels, < 0 inside
         spread = 1.4826 * float(median(np.abs(res)))
-        keep = res > -max(inner_trim_px, 2.5 * spread)
+        keep = np.abs(res) <= max(inner_trim_px, 2.5 * spread)
         if np.count_nonzero(keep) < 12:
             pts = old
             break
@@ -645,7 +646,8 @@ def fit_silhouette(
             needed to fit; with ``center_prior`` only ``min_free_px``, which is then enough for
             the ellipse too (else 20).
         inner_trim_px: free-edge pixels farther than this (or 2.5 robust sigmas) inside the
-            fitted circle are taken as misclassified occluded edges and left out.
+            fitted circle are taken as misclassified occluded edges and left out; for the
+            ellipse, also those as far outside it (a neighbour the mask ran onto).
         stem_up: (3,) camera-frame direction the fruits' stem axes lean towards (default: image
             up, a level camera and hanging fruit), or None for no prior on the orientation.
         aspect_prior: (mean, sigma) of ``log(height / width)`` of the fruit's outline.
