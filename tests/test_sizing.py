@@ -107,6 +107,24 @@ def test_population_prior_pulls_only_the_poorly_measured():
     assert shrink_to_population([good[0], sliver]) == [good[0], sliver]
 
 
+def test_population_spread_is_the_sizes_standard_deviation_not_their_mad():
+    # Sizes spread evenly over 65-90 mm (sd 7.2 mm; the MAD's sigma reads 9.3 mm): a fruit
+    # measured as 100 +- 10 mm is drawn to the tree's sizes by the weights of that spread. One
+    # gross error among the well measured (two fruits read as one, 150 mm) is left out of it.
+    from pomona.sizing import shrink_to_population
+
+    sizes = np.linspace(0.065, 0.090, 21)
+    good = [_estimate(d, 0.001) for d in sizes]
+    poor = _estimate(0.100, 0.010, method="sphere")
+    for extra in ([], [_estimate(0.150, 0.001)]):
+        d = shrink_to_population([*good, *extra, poor])[-1].diameter
+        sd = float(np.std(sizes, ddof=1))
+        w_e, w_p = 1 / 0.010**2, 1 / sd**2
+        med = float(np.median([e.diameter for e in [*good, *extra]]))
+        expected = (w_e * 0.100 + w_p * med) / (w_e + w_p)
+        assert d == pytest.approx(expected, abs=2e-4), extra
+
+
 def test_sphere_that_misses_the_depth_is_moved_onto_it():
     from pomona.sizing import _depth_gap
 

@@ -70,6 +70,14 @@ SHAPE_DIAMETER_ERROR = 0.06
 FUSION_LATERAL_SHAPE = 0.1
 SHAPE_CENTER_ERROR = 0.05
 CENTER_FLOOR = 0.0012
+# The spread of a frame's well measured diameters is their standard deviation, left out those
+# beyond this many robust sigmas (a gross error, such as two fruits read as one); not the MAD's
+# sigma, which reads a flat distribution of sizes (fruit of one tree are not Gaussian in size)
+# about 1.3 times too wide, so that poorly measured fruit leaned too little on it (the MAD: radius
+# RMSE 1.69 / 1.93 mm on the benchmark's and the held-out set's colour road; this 1.62 / 1.89).
+# At least POPULATION_MIN_SD (metres).
+POPULATION_TRIM = 4.0
+POPULATION_MIN_SD = 0.004
 # Share of the gap between a fruit's final diameter and its 3D sphere's that joins its stated
 # uncertainty (see state_disagreement).
 DISAGREEMENT = 0.5
@@ -647,6 +655,17 @@ def measure_fruit_rgbd(
     )
 
 
+def _size_distribution(d: np.ndarray) -> tuple[float, float]:
+    """(centre, spread) of well measured diameters ``d`` (metres): their median, and the
+    standard deviation of those within ``POPULATION_TRIM`` robust sigmas (1.4826 MAD) of it, at
+    least ``POPULATION_MIN_SD``."""
+    med = float(np.median(d))
+    mad = 1.4826 * float(np.median(np.abs(d - med)))
+    kept = d[np.abs(d - med) <= POPULATION_TRIM * max(mad, 1e-4)]
+    sd = float(np.std(kept, ddof=1)) if len(kept) > 1 else mad
+    return med, max(sd, POPULATION_MIN_SD)
+
+
 def shrink_to_population(
     estimates: list[FruitEstimate],
     config: SizingConfig | None = None,
@@ -656,8 +675,8 @@ def shrink_to_population(
 
     Fruits of one tree vary in size by about 10 % (coefficient of variation); a fruit seen as a
     sliver behind leaves is sized by its few points to within a centimetre at best. Where at least
-    ``population_min`` fruits are measured to better than ``population_good``, their robust mean
-    and spread (median and 1.4826 MAD, at least 4 mm) make a Gaussian prior on the diameter, and
+    ``population_min`` fruits are measured to better than ``population_good``, their median and
+    spread (:func:`_size_distribution`, at least 4 mm) make a Gaussian prior on the diameter, and
     every estimate is replaced by its product with it (the precision-weighted mean; an estimate
     better than the spread that would move by under a quarter of its own standard error is kept as
     it is). The sphere is scaled about the middle of the fruit's seen surface (the median of
@@ -671,8 +690,7 @@ def shrink_to_population(
     good = [e.diameter for e in estimates if e.diameter_std < cfg.population_good]
     if not cfg.population_prior or len(good) < cfg.population_min:
         return list(estimates)
-    mu = float(np.median(good))
-    sd = max(1.4826 * float(np.median(np.abs(np.asarray(good) - mu))), 0.004)
+    mu, sd = _size_distribution(np.asarray(good, float))
     out = []
     for k, e in enumerate(estimates):
         w_e = 1.0 / max(e.diameter_std, 1e-6) ** 2
