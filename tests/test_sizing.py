@@ -286,3 +286,26 @@ def test_an_outline_no_fruit_has_is_not_used():
     est = measure_fruit_rgbd(mask, junk, CAM, rng=rng)
     assert est is not None and est.method == "silhouette+size"
     assert _implausible_aspect(est.silhouette)
+
+
+def test_a_sphere_of_the_outlines_size_off_its_range_does_not_agree_with_it():
+    # Noisy stereo depth of a flat-looking patch can fit a sphere of about the outline's size
+    # whose centre lies centimetres in front of the fruit (on the far side of its points): the
+    # readings agree in radius, not in range, and are not combined.
+    from pomona.fit.sphere import SphereFit
+    from pomona.sizing import _Outline, _readings_agree
+
+    cfg = SizingConfig()
+    ray = np.array([0.2, -0.2, 1.0]) / np.linalg.norm([0.2, -0.2, 1.0])
+    outline = _Outline(1.34 * ray, 0.042, 0.003, 0.085)
+
+    def sphere(dist, radius=0.044, rmse=0.004):
+        return SphereFit(
+            dist * ray, radius, np.ones(300, bool), rmse, np.full(3, 0.002), 0.003, 300, "ransac"
+        )
+
+    assert _readings_agree(outline, sphere(1.345), cfg)
+    assert not _readings_agree(outline, sphere(1.27), cfg)
+    assert not _readings_agree(outline, sphere(1.345, radius=0.06), cfg)
+    # A sphere uncertain in radius is as uncertain in range (a cap's centre moves with it).
+    assert _readings_agree(outline, sphere(1.30, rmse=0.008), cfg)

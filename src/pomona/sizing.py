@@ -509,6 +509,22 @@ def _sphere_radius_se(sph: SphereFit, cfg: SizingConfig) -> float:
     return math.hypot(float(sph.radius_std), floor)
 
 
+def _readings_agree(o: _Outline, sph: SphereFit, cfg: SizingConfig) -> bool:
+    """Whether the outline's reading and the sphere's are of one fruit: radii within three
+    standard errors (the sphere's fit's, floored by ``agree_floor``), and centres at ranges
+    along the viewing ray within three (the sphere's range moves with its radius, so its
+    radius's full error; at least ``front_tolerance``). Noisy stereo depth of a nearly flat
+    patch can fit a sphere of about the outline's size whose centre lies in front of the points,
+    centimetres off the fruit."""
+    if abs(sph.radius - o.radius) >= 3 * math.hypot(
+        o.radius_se, math.hypot(float(sph.radius_std), cfg.agree_floor)
+    ):
+        return False
+    ray = o.center / np.linalg.norm(o.center)
+    gap = abs(float((sph.center - o.center) @ ray))
+    return gap < max(cfg.front_tolerance, 3 * math.hypot(o.radius_se, _sphere_radius_se(sph, cfg)))
+
+
 def _fuse(o: _Outline, sph: SphereFit, sil: SilhouetteFit, cfg: SizingConfig):
     """Outline and sphere that agree, combined by their uncertainties: (centre, its per-axis
     variance, radius, its standard error, diameter)."""
@@ -584,9 +600,7 @@ def measure_fruit_rgbd(
         return None
 
     if outline is not None and sph is not None:
-        agree = abs(sph.radius - outline.radius) < 3 * math.hypot(
-            outline.radius_se, math.hypot(float(sph.radius_std), cfg.agree_floor)
-        )
+        agree = _readings_agree(outline, sph, cfg)
         if not agree and _surface_misfit(
             points, sph.center, sph.radius
         ) < MISFIT_RATIO * _surface_misfit(points, outline.center, outline.radius):
