@@ -369,11 +369,12 @@ def main() -> None:
         print(head)
         print("-" * len(head))
         # "paper": the truth masks sized as the pomegranate paper does (OPTICS, then a RANSAC
-        # sphere on the fruit's points; no outline, no population prior): the baseline of the
-        # sizing stage, run here in the same process.
+        # sphere on the fruit's points at a fixed inlier distance; no outline, no population
+        # prior): the baseline of the sizing stage, run here in the same process.
         paper = dataclasses.replace(
             config,
             sizing=dataclasses.replace(config.sizing, use_silhouette=False, population_prior=False),
+            inlier_noise_sigmas=0.0,
         )
         # (diameter error) / (stated std) of matched fruits, our sizing, per segmenter.
         z: dict[str, list[float]] = {"color": [], "truth": [], "maskrcnn": [], "color+maskrcnn": []}
