@@ -98,6 +98,9 @@ def test_outputs_exist_and_agree(synth_seq, rgbd_run):
             assert (out / "clouds" / f"{n}.ply").stat().st_size > 0
         per_frame = json.loads((out / "frames" / f"{n}.json").read_text())
         assert len(per_frame["fruits"]) == sum(r["frame"] == n for r in recs)
+        # The frame's depth noise as measured (a Kinect v2 at a metre or so: 1-2.5 mm).
+        if n in with_fruits:
+            assert 0.5 < per_frame["depth_noise_mm"] < 2.5, per_frame["depth_noise_mm"]
     text = re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", (out / "report.html").read_text()))
     assert re.search(rf"\b{len(recs)} fruit detections\b", text), text[:500]
     assert re.search(rf"\b{N_FRAMES} frames\b", text), text[:500]
