@@ -25,19 +25,16 @@ class TruthMasks:
         return [Instance.from_mask(self.ids == k, 1.0) for k in np.unique(self.ids) if k > 0]
 
 
+def _red_scene(root, **spec):
+    """A generated sequence of 24 red apples (``spec``: the rest of its RGBDDatasetSpec)."""
+    write_rgbd_dataset(root, RGBDDatasetSpec(n_fruits=24, cultivars=("red",), **spec))
+    return root
+
+
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("rgbd3d")
-    spec = RGBDDatasetSpec(
-        frames=2,
-        sensor="kinect_v2",
-        seed=11,
-        n_fruits=24,
-        cultivars=("red",),
-        distances_m=(1.0, 1.2),
-    )
-    write_rgbd_dataset(root, spec)
-    return root
+    return _red_scene(root, frames=2, sensor="kinect_v2", seed=11, distances_m=(1.0, 1.2))
 
 
 def _run(root, config=None):
@@ -117,17 +114,14 @@ def test_stated_uncertainties_are_honest(scene):
 @pytest.fixture(scope="module")
 def stereo_scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("rgbd_d435")
-    spec = RGBDDatasetSpec(
+    return _red_scene(
+        root,
         frames=6,
         sensor="realsense_d435",
         seed=13,
-        n_fruits=24,
-        cultivars=("red",),
         distances_m=(1.1, 1.3, 1.5),
         resolution=(848, 480),
     )
-    write_rgbd_dataset(root, spec)
-    return root
 
 
 def test_stereo_depth_noise_widens_the_spheres_inlier_distance(scene, stereo_scene):
