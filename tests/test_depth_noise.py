@@ -66,3 +66,5 @@ def test_too_little_depth_gives_none_and_bad_shapes_are_errors():
     assert depth_noise(np.zeros((50, 50)), np.ones((50, 50), bool)) is None
     with pytest.raises(InputError, match="one"):
         depth_noise(np.zeros((10, 12)), np.ones((12, 10), bool))
+    with pytest.raises(InputError, match="step"):
+        depth_noise(z, m, step=0)

@@ -7,12 +7,13 @@ second's points as outliers and fits the noise; so the road measures the noise o
 the fruit it found and sets the threshold from it.
 
 The estimator: second differences ``d(u - s) - 2 d(u) + d(u + s)`` along rows and columns, at a
-step ``s`` of two pixels (stereo noise is correlated over neighbouring pixels: a one-pixel step
-reads the D435 model's noise, blurred by a pixel, at under a third, two pixels at about 0.7, which
-the inlier threshold's factor absorbs; three would add the fruit's curvature), on pixels whose three depths are valid and inside the mask. A smooth surface
-contributes its curvature only (well under a millimetre on a fruit at that step), independent
-noise ``sqrt(6)`` sigma. Robust to edges and outliers: values beyond four robust sigmas (1.4826 MAD)
-of the median are dropped before the RMS is taken (the RMS, not the MAD, because depth quantised to
+step ``s`` of two pixels, on pixels whose three depths are valid and inside the mask. A smooth
+surface contributes its curvature only (well under a millimetre on a fruit at that step),
+independent noise ``sqrt(6)`` sigma. Stereo noise is correlated over neighbouring pixels: a
+one-pixel step reads the D435 model's noise (blurred by a pixel) at under a third of its sigma,
+two pixels at about 0.7, which the inlier distance's factor absorbs; three would add the fruit's
+curvature. Robust to edges and outliers: values beyond four robust sigmas (1.4826 MAD) of the
+median are dropped before the RMS is taken (the RMS, not the MAD, because depth quantised to
 millimetres makes a MAD of a few millimetres coarse).
 """
 
@@ -31,6 +32,11 @@ MIN_SAMPLES = 50
 def second_differences(depth_m: np.ndarray, mask: np.ndarray, step: int = 2) -> np.ndarray:
     """(N,) second differences (metres) of ``depth_m`` along rows and columns at ``step`` pixels,
     where the three depths are valid and inside ``mask`` ((H, W) bool)."""
+    if int(step) != step or step < 1:
+        raise InputError(
+            f"the second differences' step must be a whole number of pixels >= 1, got {step!r}"
+        )
+    step = int(step)
     d = np.asarray(depth_m, dtype=float)
     m = np.asarray(mask, bool)
     if d.shape != m.shape or d.ndim != 2:

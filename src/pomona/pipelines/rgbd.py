@@ -351,8 +351,10 @@ def process_frame(
     t0 = time.perf_counter()
     instances = [i for i in seg.segment(color, depth) if i.area >= cfg.min_mask_px]
     t["segment"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     noise = _depth_noise(depth, instances)
     sizing = _fit_sizing(cfg, noise)
+    t_noise = time.perf_counter() - t0
 
     # Each instance is processed in a window around it (its box and a margin for the edge
     # probes) with the window's camera: the same 3D points, a fraction of the pixels.
@@ -422,7 +424,7 @@ def process_frame(
     )
     shrunk = state_disagreement(shrunk)
     fruits = [dataclasses.replace(f, estimate=e) for f, e in zip(fruits, shrunk, strict=True)]
-    t["fit"] = time.perf_counter() - t0
+    t["fit"] = time.perf_counter() - t0 + t_noise
     return FrameResult(name, tuple(fruits), t, len(instances), n_no_depth, noise)
 
 
