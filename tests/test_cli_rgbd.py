@@ -101,16 +101,22 @@ def test_outputs_exist_and_agree(synth_seq, rgbd_run):
         # The frame's depth noise as measured (a Kinect v2 at a metre or so: 1-2.5 mm).
         if n in with_fruits:
             assert 0.5 < per_frame["depth_noise_mm"] < 2.5, per_frame["depth_noise_mm"]
+    noise = json.loads((out / "fruits.json").read_text())["depth_noise_mm"]
+    assert with_fruits <= set(noise) and all(0.5 < v < 2.5 for v in noise.values()), noise
     text = re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", (out / "report.html").read_text()))
+    assert "Depth noise measured on the fruit: median" in text
     assert re.search(rf"\b{len(recs)} fruit detections\b", text), text[:500]
     assert re.search(rf"\b{N_FRAMES} frames\b", text), text[:500]
 
 
 def test_rerun_resumes(synth_seq, rgbd_run, capsys):
     out, mtimes = rgbd_run
+    noise = json.loads((out / "fruits.json").read_text())["depth_noise_mm"]
     rc, stdout, _ = _run(capsys, ["rgbd", synth_seq, "--out", out, "--quiet"])
     assert rc == 0
     assert f"0 done, {N_FRAMES} reused" in stdout
+    # The reused frames' measurements come back from their records.
+    assert json.loads((out / "fruits.json").read_text())["depth_noise_mm"] == noise
     after = {p.name: p.stat().st_mtime_ns for p in (out / "frames").glob("*.json")}
     assert after == mtimes
     # Other options make the earlier results stale: the frames are processed again.

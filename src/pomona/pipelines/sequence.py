@@ -2,13 +2,15 @@
 
 Layout of the output folder ``OUT``::
 
-    OUT/frames/NAME.json     the fruits of one frame (written atomically as each frame finishes)
+    OUT/frames/NAME.json     the fruits of one frame (written atomically as each frame finishes),
+                             its timings and its depth noise as measured (``depth_noise_mm``)
     OUT/overlays/NAME.png    the frame with each fruit's outline, id and diameter
     OUT/clouds/NAME.ply      the fruits' points (coloured by fruit) and their fitted spheres
     OUT/fruits.json          every fruit of every frame, the pomona version, the resolved options,
                              ``failed_frames``: the frames skipped, ``{"frame", "error"}`` each,
-                             and ``instances_without_depth``: fruit-coloured regions with no depth
-                             to locate them (outside the depth camera's view, depth holes)
+                             ``instances_without_depth``: fruit-coloured regions with no depth
+                             to locate them (outside the depth camera's view, depth holes), and
+                             ``depth_noise_mm``: each frame's measured depth noise, by name
     OUT/fruits.csv           one row per fruit
     OUT/report.html          counts, sizes, EU size bands, overlays and a table
 
@@ -90,7 +92,7 @@ def _write_frame_outputs(out: Path, frame: RGBDFrame, result: FrameResult, recor
 @dataclass(frozen=True)
 class _Outcome:
     """What became of one frame: its fruit records (None if it failed, with ``error``), the
-    stage timings (seconds) and its instances without depth."""
+    stage timings (seconds), its instances without depth and its measured depth noise."""
 
     name: str
     records: list[dict] | None
@@ -98,6 +100,7 @@ class _Outcome:
     timings: dict = dataclasses.field(default_factory=dict)
     no_depth: int = 0
     reused: bool = False
+    depth_noise_mm: float | None = None
 
 
 def _previous(path: Path, name: str, options: dict) -> _Outcome | None:
@@ -116,7 +119,9 @@ def _previous(path: Path, name: str, options: dict) -> _Outcome | None:
         return None
     log.info("frame %s: done in an earlier run, skipped", name)
     no_depth = int(prev.get("instances_without_depth", 0))
-    return _Outcome(name, prev["fruits"], no_depth=no_depth, reused=True)
+    noise = prev.get("depth_noise_mm")
+    noise = float(noise) if isinstance(noise, (int, float)) else None
+    return _Outcome(name, prev["fruits"], no_depth=no_depth, reused=True, depth_noise_mm=noise)
 
 
 def _run_frame(
@@ -147,6 +152,7 @@ def _run_frame(
             name, None, f"unexpected {type(exc).__name__}: {exc} (a bug; please report it)"
         )
     recs = fruit_records(result)
+    noise_mm = None if result.depth_noise is None else 1000.0 * result.depth_noise
     _write_frame_outputs(out, frame, result, recs)
     write_json_atomic(
         out / "frames" / f"{name}.json",
@@ -157,14 +163,12 @@ def _run_frame(
                 "fruits": recs,
                 "instances": result.n_instances,
                 "instances_without_depth": result.n_no_depth,
-                "depth_noise_mm": (
-                    None if result.depth_noise is None else 1000.0 * result.depth_noise
-                ),
+                "depth_noise_mm": noise_mm,
                 "timings": result.timings,
             }
         ),
     )
-    return _Outcome(name, recs, None, dict(result.timings), result.n_no_depth)
+    return _Outcome(name, recs, None, dict(result.timings), result.n_no_depth, False, noise_mm)
 
 
 def _worker_init() -> None:
@@ -262,6 +266,7 @@ def run_sequence(
     records: list[dict] = []
     done, reused, failed = [], [], []
     no_depth = 0
+    noise: dict[str, float] = {}
     times: dict[str, float] = {}
     for i in sorted(outcomes):
         o = outcomes[i]
@@ -271,10 +276,16 @@ def run_sequence(
         (reused if o.reused else done).append(o.name)
         records += o.records
         no_depth += o.no_depth
+        if o.depth_noise_mm is not None:
+            noise[o.name] = o.depth_noise_mm
         for k, v in o.timings.items():
             times[k] = times.get(k, 0.0) + v
     failed_doc = [{"frame": n, "error": e} for n, e in failed]
-    extra = {"failed_frames": failed_doc, "instances_without_depth": no_depth}
+    extra = {
+        "failed_frames": failed_doc,
+        "instances_without_depth": no_depth,
+        "depth_noise_mm": noise,
+    }
     write_results(out, records, options=options, extra=extra)
     write_run_report(out, n_frames=len(done) + len(reused), title=title)
     return SequenceSummary(

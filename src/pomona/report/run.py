@@ -4,6 +4,7 @@ evaluation against truth after ``pomona evaluate``."""
 from __future__ import annotations
 
 from pathlib import Path
+from statistics import median
 
 from pomona.eval.fruits import FruitMetrics
 from pomona.io.results import read_results
@@ -33,6 +34,13 @@ def write_run_report(
     if metrics is not None and metrics.split_pairs:
         summary = metrics.split_summary()
         notes.append(summary[0].upper() + summary[1:] + ".")
+    noise = [v for v in (doc.get("depth_noise_mm") or {}).values() if isinstance(v, (int, float))]
+    if noise:
+        notes.append(
+            f"Depth noise measured on the fruit: median {median(noise):.1f} mm over "
+            f"{len(noise)} frame(s) ({min(noise):.1f}-{max(noise):.1f} mm); the spheres' inlier "
+            "distance follows it (time-of-flight cameras 1-2 mm, stereo ones several mm)."
+        )
     failed = doc.get("failed_frames") or []
     if failed:
         notes.append(
