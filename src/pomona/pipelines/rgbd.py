@@ -299,18 +299,6 @@ def _box_in(mask: np.ndarray, win: tuple[int, int, int, int]) -> np.ndarray:
     return np.array([x0, y0, x1, y1], dtype=np.float64)
 
 
-def _depth_noise(depth: np.ndarray, instances: list[Instance]) -> float | None:
-    """The depth noise's standard deviation (metres) on the instances' pixels (their windows'
-    second differences pooled, :mod:`pomona.depth_noise`), or None where too few are valid."""
-    if not instances:
-        return None
-    samples = []
-    for inst in instances:
-        win = _instance_window(inst, 0)
-        samples.append(second_differences(_view(depth, win), _view(inst.mask, win)))
-    return noise_sigma(np.concatenate(samples))
-
-
 def _fit_sizing(cfg: RGBDConfig, noise: float | None) -> SizingConfig:
     """The sizing options the frame's fruits are measured with: ``cfg.sizing``, its spheres'
     inlier distance raised to ``inlier_noise_sigmas`` times the depth ``noise`` where that is
@@ -351,10 +339,6 @@ def process_frame(
     t0 = time.perf_counter()
     instances = [i for i in seg.segment(color, depth) if i.area >= cfg.min_mask_px]
     t["segment"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    noise = _depth_noise(depth, instances)
-    sizing = _fit_sizing(cfg, noise)
-    t_noise = time.perf_counter() - t0
 
     # Each instance is processed in a window around it (its box and a margin for the edge
     # probes) with the window's camera: the same 3D points, a fraction of the pixels.
@@ -368,10 +352,17 @@ def process_frame(
     # (window, camera, mask, frustum, instance) of each instance with depth, for the leftovers.
     tried = []
     n_no_depth = 0
+    # The depth's second differences on the instances: its noise, which the sizing's spheres
+    # are fitted for (timed with the fit).
+    diffs = []
+    t_noise = 0.0
     for inst in instances:
         win = _instance_window(inst, _WINDOW_MARGIN_PX)
         cam = _camera(intrinsics, win)
         mask = _view(inst.mask, win)
+        t0 = time.perf_counter()
+        diffs.append(second_differences(_view(depth, win), mask))
+        t_noise += time.perf_counter() - t0
         t0 = time.perf_counter()
         fr = frustum_points(_view(depth, win), cam, mask, z_range=cfg.z_range)
         t["frustum"] += time.perf_counter() - t0
@@ -386,6 +377,8 @@ def process_frame(
         tried.append((win, cam, mask, fr, inst))
 
     t0 = time.perf_counter()
+    noise = noise_sigma(np.concatenate(diffs)) if diffs else None
+    sizing = _fit_sizing(cfg, noise)
     # Masks that may stop short of their fruit's pieces beyond a leaf grow into those that look
     # like the fruit.
     if cfg.grow_masks:
