@@ -168,7 +168,13 @@ def _run_frame(
             }
         ),
     )
-    return _Outcome(name, recs, None, dict(result.timings), result.n_no_depth, False, noise_mm)
+    return _Outcome(
+        name,
+        recs,
+        timings=dict(result.timings),
+        no_depth=result.n_no_depth,
+        depth_noise_mm=noise_mm,
+    )
 
 
 def _worker_init() -> None:
