@@ -302,7 +302,7 @@ def _column_medians(points: np.ndarray) -> np.ndarray:
     return np.array([median(p[:, k]) for k in range(3)])
 
 
-def _confidence(diameter_std: float, diameter: float) -> float:
+def size_confidence(diameter_std: float, diameter: float) -> float:
     """``FruitEstimate.confidence``: exp(-relative standard error / 0.1), in (0, 1]."""
     return float(math.exp(-(diameter_std / diameter) / 0.1))
 
@@ -379,7 +379,7 @@ def _outline_only(sil: SilhouetteFit, n_points: int, cfg: SizingConfig) -> Fruit
         diameter_std=float(d_std),
         center_std=np.full(3, dist * r_std / r),
         visible_fraction=float(sil.visible_fraction),
-        confidence=float(_confidence(d_std, diam)),
+        confidence=float(size_confidence(d_std, diam)),
         method="silhouette+size",
         n_points=n_points,
         silhouette=sil,
@@ -658,7 +658,7 @@ def measure_fruit_rgbd(
         dist = float(np.linalg.norm(center))
         area_full = math.pi * (intrinsics.fx * r / max(dist - r, 1e-6)) ** 2
         vis = float(min(1.0, np.count_nonzero(mask) / area_full))
-    confidence = _confidence(d_se, diam)
+    confidence = size_confidence(d_se, diam)
     return FruitEstimate(
         center=np.asarray(center, float),
         diameter=float(diam),
@@ -736,7 +736,7 @@ def shrink_to_population(
                 diameter=float(d),
                 diameter_std=float(d_std),
                 center_std=np.hypot(e.center_std, 0.5 * d_std),
-                confidence=_confidence(d_std, d),
+                confidence=size_confidence(d_std, d),
                 method=e.method + "+prior",
             )
         )
@@ -761,5 +761,5 @@ def state_disagreement(estimates: list[FruitEstimate]) -> list[FruitEstimate]:
             continue
         delta = abs(2.0 * float(e.sphere.radius) - e.diameter)
         std = math.hypot(e.diameter_std, DISAGREEMENT * delta)
-        out.append(replace(e, diameter_std=std, confidence=_confidence(std, e.diameter)))
+        out.append(replace(e, diameter_std=std, confidence=size_confidence(std, e.diameter)))
     return out

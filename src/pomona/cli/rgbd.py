@@ -111,6 +111,13 @@ def register(subparsers) -> None:
         help="frames processed at once, each in a process of its own (default 1); the results "
         "are the same as with 1",
     )
+    p.add_argument(
+        "--no-track",
+        action="store_true",
+        help="size every frame's fruits from that frame alone (default: a fruit seen in several "
+        "frames of a sequence is found again by registering the frames on their fruits, and "
+        "its size and centre are fused over them)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -283,6 +290,7 @@ def run(args: argparse.Namespace) -> int:
             rng_seed=args.seed,
             jobs=args.jobs,
             title=f"pomona: fruits in {label}",
+            track=not args.no_track,
         )
     finally:
         if bar is not None:
@@ -305,9 +313,15 @@ def run(args: argparse.Namespace) -> int:
             f"{summary.no_depth} fruit-coloured region(s) had no depth to locate them (outside "
             "the depth camera's field of view, or in depth holes) and were not measured"
         )
-    if summary.records and not args.quiet:
+    sized = summary.records
+    if summary.n_tracks is not None and n_ok > 1:
+        print(
+            f"{summary.n_tracks} distinct fruits: each seen in one or more frames, sized over them"
+        )
+        sized = list({r["track"]: r for r in summary.records}.values())
+    if sized and not args.quiet:
         from pomona.grading import grade
 
-        bands = grade([r["diameter_mm"] for r in summary.records])
+        bands = grade([r["diameter_mm"] for r in sized])
         print("EU size bands (mm): " + ", ".join(f"{b} {n}" for b, n in bands.items() if n))
     return 0

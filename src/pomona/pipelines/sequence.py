@@ -7,12 +7,21 @@ Layout of the output folder ``OUT``::
     OUT/overlays/NAME.png    the frame with each fruit's outline, id and diameter
     OUT/clouds/NAME.ply      the fruits' points (coloured by fruit) and their fitted spheres
     OUT/fruits.json          every fruit of every frame, the pomona version, the resolved options,
+                             ``tracking``: how the frames were registered and how many distinct
+                             fruits they show (below),
                              ``failed_frames``: the frames skipped, ``{"frame", "error"}`` each,
                              ``instances_without_depth``: fruit-coloured regions with no depth
                              to locate them (outside the depth camera's view, depth holes), and
                              ``depth_noise_mm``: each frame's measured depth noise, by name
     OUT/fruits.csv           one row per fruit
     OUT/report.html          counts, sizes, EU size bands, overlays and a table
+
+A fruit seen in several frames is one track (:mod:`pomona.track`: the frames registered by
+their fruits' centres): its records in ``fruits.json`` carry the track's fused diameter and
+centre (``diameter_mm``, ``center_m``, their ``_std_mm``), ``track`` (its number, from 1) and
+``views`` (frames fused), and keep the frame's own measurement as ``view_diameter_mm``,
+``view_diameter_std_mm`` and ``view_center_m``. ``frames/NAME.json`` and the clouds hold the
+frame's own measurements; the overlays show the fused ones.
 
 A rerun skips frames whose ``frames/NAME.json`` was made with the same options, unless told to
 redo them, so an interrupted run picks up where it stopped.
@@ -30,7 +39,9 @@ from pathlib import Path
 import numpy as np
 
 from pomona.errors import InputError, PomonaError
+from pomona.grading import size_class
 from pomona.io.atomic import write_json_atomic
+from pomona.io.coco import decode_rle
 from pomona.io.pointcloud import label_colors, merge_meshes, sphere_mesh, write_ply
 from pomona.io.results import to_jsonable, write_results
 from pomona.io.rgbd import RGBDFrame, RGBDFrameRef
@@ -38,6 +49,8 @@ from pomona.pipelines.rgbd import FrameResult, RGBDConfig, fruit_records, proces
 from pomona.report.overlay import draw_fruits, save_rgb_png
 from pomona.report.run import write_run_report
 from pomona.segment2d import make_segmenter
+from pomona.sizing import size_confidence
+from pomona.track import FrameFruits, TrackOptions, track_fruits
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +68,7 @@ class SequenceSummary:
     failed: tuple[tuple[str, str], ...]
     timings: dict
     no_depth: int = 0
+    n_tracks: int | None = None
 
 
 def config_dict(config: RGBDConfig) -> dict:
@@ -63,17 +77,25 @@ def config_dict(config: RGBDConfig) -> dict:
 
 
 def _label(record: dict) -> str:
-    """Overlay text of one fruit: id, diameter and its uncertainty, e.g. ``"3: 74+-2 mm"``."""
+    """Overlay text of one fruit: id, diameter and its uncertainty, and the frames fused where
+    more than its own, e.g. ``"3: 74+-2 mm"``, ``"3: 74+-1 mm x4"``."""
     std = record.get("diameter_std_mm")
     # OpenCV's Hershey fonts are ASCII only.
     pm = f"+-{std:.0f}" if isinstance(std, (int, float)) and np.isfinite(std) else ""
-    return f"{record['id']}: {record['diameter_mm']:.0f}{pm} mm"
+    views = record.get("views", 1)
+    return f"{record['id']}: {record['diameter_mm']:.0f}{pm} mm" + (
+        f" x{views}" if views > 1 else ""
+    )
+
+
+def _write_overlay(out: Path, name: str, color: np.ndarray, records: list[dict]) -> None:
+    masks = [decode_rle(r["mask_rle"]) for r in records]
+    img = draw_fruits(color, masks, [_label(r) for r in records])
+    save_rgb_png(out / "overlays" / f"{name}.png", img)
 
 
 def _write_frame_outputs(out: Path, frame: RGBDFrame, result: FrameResult, records: list[dict]):
-    labels = [_label(r) for r in records]
-    img = draw_fruits(frame.color, [f.mask for f in result.fruits], labels)
-    save_rgb_png(out / "overlays" / f"{frame.name}.png", img)
+    _write_overlay(out, frame.name, frame.color, records)
     if result.fruits:
         pts = np.concatenate([f.points for f in result.fruits])
         lab = np.concatenate([np.full(len(f.points), k) for k, f in enumerate(result.fruits)])
@@ -205,6 +227,81 @@ def _run_parallel(todo, jobs: int, rng_seed: int, out: Path, cfg: RGBDConfig, op
                 yield i, _Outcome(name, None, f"worker process failed: {type(exc).__name__}: {exc}")
 
 
+def _frame_fruits(records: list[dict]) -> tuple[FrameFruits, np.ndarray]:
+    """The fruits of one frame's records that can be tracked, and their indices (a record
+    without a finite centre, diameter or uncertainty keeps its own values)."""
+    rows, keep = [], []
+    for k, r in enumerate(records):
+        try:
+            c = np.asarray(r["center_m"], dtype=float).reshape(3)
+            cs = np.asarray(r["center_std_mm"], dtype=float).reshape(3) / 1000
+            d, ds = float(r["diameter_mm"]) / 1000, float(r["diameter_std_mm"]) / 1000
+        except (KeyError, TypeError, ValueError):
+            continue
+        if np.isfinite(np.r_[c, cs, d, ds]).all() and d > 0:
+            rows.append((c, d, max(ds, 1e-4), np.maximum(cs, 1e-4)))
+            keep.append(k)
+    if not rows:
+        return FrameFruits(np.zeros((0, 3)), [], [], np.zeros((0, 3))), np.zeros(0, dtype=int)
+    c, d, ds, cs = zip(*rows, strict=True)
+    return FrameFruits(np.array(c), np.array(d), np.array(ds), np.array(cs)), np.array(keep)
+
+
+def track_records(
+    frames: list[tuple[str, list[dict]]], options: TrackOptions | None = None
+) -> tuple[list[list[dict]], dict]:
+    """Join the fruit records of a sequence's frames (``(name, records)`` in the order taken)
+    into tracks and give each record its track's fused values (module docstring).
+
+    Returns the new records per frame and the ``tracking`` entry of ``fruits.json``: the
+    options, ``distinct_fruits``, ``registrations`` (``[frame_a, frame_b, fruits matched, RMS
+    mm]``) and per frame its registered ``group`` and camera-to-group-reference ``pose``."""
+    opts = options or TrackOptions()
+    parts = [_frame_fruits(recs) for _name, recs in frames]
+    tracks = track_fruits([p[0] for p in parts], opts)
+    out: list[list[dict]] = []
+    next_id = tracks.n_tracks
+    for k, ((_name, recs), (_ff, keep)) in enumerate(zip(frames, parts, strict=True)):
+        new = [dict(r) for r in recs]
+        for r in new:  # untrackable records are tracks of their own
+            r.update(track=None, views=1)
+        for j, idx in enumerate(keep):
+            r = new[idx]
+            d, ds = tracks.diameter[k][j] * 1000, tracks.diameter_std[k][j] * 1000
+            r.update(
+                view_diameter_mm=r["diameter_mm"],
+                view_diameter_std_mm=r["diameter_std_mm"],
+                view_center_m=r["center_m"],
+                diameter_mm=float(d),
+                diameter_std_mm=float(ds),
+                radius_mm=float(d / 2),
+                center_m=[float(v) for v in tracks.center[k][j]],
+                center_std_mm=[float(v) * 1000 for v in tracks.center_std[k][j]],
+                confidence=float(size_confidence(ds, d)),
+                track=int(tracks.track[k][j]) + 1,
+                views=int(tracks.views[k][j]),
+                size_class=size_class(float(d)),
+            )
+        for r in new:
+            if r["track"] is None:
+                next_id += 1
+                r["track"] = next_id
+        out.append(new)
+    names = [name for name, _ in frames]
+    info = {
+        "options": to_jsonable(dataclasses.asdict(opts)),
+        "distinct_fruits": next_id,
+        "registrations": [
+            [names[a], names[b], len(r.pairs), r.rms * 1000] for a, b, r in tracks.registrations
+        ],
+        "frames": {
+            names[k]: {"group": int(tracks.group[k]), "pose": tracks.pose[k].tolist()}
+            for k in range(len(frames))
+        },
+    }
+    return out, info
+
+
 def run_sequence(
     frames: Iterable[RGBDFrameRef | RGBDFrame],
     out_dir: str | Path,
@@ -216,6 +313,7 @@ def run_sequence(
     rng_seed: int = 0,
     jobs: int = 1,
     title: str = "pomona: fruits found",
+    track: bool | TrackOptions = True,
 ) -> SequenceSummary:
     """Run the RGB-D road on every frame and write the output folder (module docstring).
 
@@ -232,6 +330,8 @@ def run_sequence(
             same results as an uninterrupted serial one.
         jobs: frames processed at once, each in a worker process of its own (1: in this
             process, one after the other).
+        track: join a fruit's records across frames and fuse them (True, or the options of
+            :mod:`pomona.track`); False: every frame's fruits as measured there alone.
     """
     cfg = config or RGBDConfig()
     if int(jobs) != jobs or jobs < 1:
@@ -269,18 +369,18 @@ def run_sequence(
         if progress:
             progress(finished, total, outcome.name)
 
-    records: list[dict] = []
     done, reused, failed = [], [], []
     no_depth = 0
     noise: dict[str, float] = {}
     times: dict[str, float] = {}
+    per_frame: list[tuple[int, str, list[dict]]] = []
     for i in sorted(outcomes):
         o = outcomes[i]
         if o.records is None:
             failed.append((o.name, o.error))
             continue
         (reused if o.reused else done).append(o.name)
-        records += o.records
+        per_frame.append((i, o.name, o.records))
         no_depth += o.no_depth
         if o.depth_noise_mm is not None:
             noise[o.name] = o.depth_noise_mm
@@ -292,8 +392,24 @@ def run_sequence(
         "instances_without_depth": no_depth,
         "depth_noise_mm": noise,
     }
+    n_tracks = None
+    if track is not False:
+        opts = track if isinstance(track, TrackOptions) else TrackOptions()
+        fused, extra["tracking"] = track_records([(n, r) for _i, n, r in per_frame], opts)
+        n_tracks = extra["tracking"]["distinct_fruits"]
+        for (i, name, old), new in zip(per_frame, fused, strict=True):
+            if [_label(r) for r in old] != [_label(r) for r in new]:
+                item = frames[i]
+                try:
+                    color = item.load().color if isinstance(item, RGBDFrameRef) else item.color
+                except PomonaError as exc:  # it was read before; the overlay keeps its labels
+                    log.warning("frame %s: overlay not redrawn: %s", name, exc)
+                    continue
+                _write_overlay(out, name, color, new)
+        per_frame = [(i, n, r) for (i, n, _old), r in zip(per_frame, fused, strict=True)]
+    records = [r for _i, _n, recs in per_frame for r in recs]
     write_results(out, records, options=options, extra=extra)
     write_run_report(out, n_frames=len(done) + len(reused), title=title)
     return SequenceSummary(
-        tuple(records), tuple(done), tuple(reused), tuple(failed), times, no_depth
+        tuple(records), tuple(done), tuple(reused), tuple(failed), times, no_depth, n_tracks
     )

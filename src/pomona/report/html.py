@@ -90,7 +90,16 @@ def write_report(
         metrics_table: optional evaluation rows ``[name, value, ...]``.
         pr_curve: optional path (relative) of a precision-recall PNG.
     """
-    d = np.array([f["diameter_mm"] for f in fruits], dtype=float)
+    tracked = n_frames > 1 and bool(fruits) and all(f.get("track") is not None for f in fruits)
+    if tracked:
+        # One size per distinct fruit: a track's records all hold its fused diameter.
+        first: dict = {}
+        for f in fruits:
+            first.setdefault(f["track"], f)
+        sized = list(first.values())
+    else:
+        sized = fruits
+    d = np.array([f["diameter_mm"] for f in sized], dtype=float)
     bands = grade(d)
     cards = [
         ("fruits" if n_frames <= 1 else "fruit detections (per frame)", len(fruits)),
@@ -98,16 +107,20 @@ def write_report(
         ("median diameter", f"{np.median(d):.1f} mm" if len(d) else "–"),
         ("at or above 60 mm", f"{(d >= 60).mean():.0%}" if len(d) else "–"),
     ]
+    if tracked:
+        cards.insert(1, ("distinct fruits (tracked across frames)", len(sized)))
+        sub = (
+            " · a fruit seen in several frames is one track, its size fused over them (x N on"
+            " the overlays); sizes and bands count each distinct fruit once"
+        )
+    elif n_frames > 1:
+        sub = " · a fruit seen in several frames is counted in each: frames are measured one by one"
+    else:
+        sub = ""
     parts = [
         f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
         f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>",
-        f"<p class='sub'>pomona {__version__}"
-        + (
-            " · a fruit seen in several frames is counted in each: frames are measured one by one"
-            if n_frames > 1
-            else ""
-        )
-        + "</p>",
+        f"<p class='sub'>pomona {__version__}{html.escape(sub)}</p>",
         "<div class='cards'>"
         + "".join(f"<div class='card'><b>{v}</b>{html.escape(k)}</div>" for k, v in cards)
         + "</div>",
@@ -134,6 +147,8 @@ def write_report(
         [
             f.get("frame", ""),
             f["id"],
+            f.get("track", ""),
+            f.get("views", ""),
             f"{_num(f.get('diameter_mm'), '.1f')} ± {_num(f.get('diameter_std_mm'), '.1f')}",
             f.get("size_class") or size_class(float(f.get("diameter_mm") or "nan")),
             " ".join(_num(c, ".3f") for c in f["center_m"]),
@@ -150,6 +165,8 @@ def write_report(
             [
                 "frame",
                 "id",
+                "track",
+                "views",
                 "diameter (mm)",
                 "EU class",
                 "centre (m)",
