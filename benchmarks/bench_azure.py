@@ -143,7 +143,8 @@ def road_accuracy(seeds: tuple[int, ...]) -> None:
     from pomona.synth.dataset import RGBDDatasetSpec, write_rgbd_dataset
 
     cfg = road.RGBDConfig()
-    rows = {"extracted .mkv": ([], []), "simulator's frames": ([], [])}
+    rows = {k: ([], []) for k in ("extracted .mkv", "simulator's frames")}
+    rows |= {k + ", each frame alone": ([], []) for k in list(rows)}
     with tempfile.TemporaryDirectory() as tmp:
         for seed in seeds:
             rec_dir, sim_dir = Path(tmp) / f"rec{seed}", Path(tmp) / f"sim{seed}"
@@ -160,19 +161,20 @@ def road_accuracy(seeds: tuple[int, ...]) -> None:
                 ),
             )  # fmt: skip
             for key, folder in (("extracted .mkv", seq), ("simulator's frames", sim_dir)):
-                preds, truths, *_ = b.run_set(folder, "color", cfg)
-                rows[key][0].extend(preds)
-                rows[key][1].extend(truths)
+                preds, single, truths, *_ = b.run_set(folder, "color", cfg)
+                for k, p in ((key, preds), (key + ", each frame alone", single)):
+                    rows[k][0].extend(p)
+                    rows[k][1].extend(truths)
     print(
         f"\nthe colour road, {len(seeds)} trees x 3 frames at 1.0 / 1.2 / 1.5 m, Azure Kinect model:"
     )
     print(
-        f"{'frames':20s} {'truths':>6s} {'F1':>6s} {'radius RMSE mm':>15s} {'centre MAE mm':>14s}"
+        f"{'frames':38s} {'truths':>6s} {'F1':>6s} {'radius RMSE mm':>15s} {'centre MAE mm':>14s}"
     )
     for key, (preds, truths) in rows.items():
         g = evaluate_fruits(preds, truths).overall
         print(
-            f"{key:20s} {g.n_true:6d} {g.f1:6.3f} {g.radius_rmse_mm:15.2f} {g.center_mae_mm:14.2f}"
+            f"{key:38s} {g.n_true:6d} {g.f1:6.3f} {g.radius_rmse_mm:15.2f} {g.center_mae_mm:14.2f}"
         )
 
 

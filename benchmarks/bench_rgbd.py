@@ -58,6 +58,7 @@ from pomona.eval.fruits import FramePredictions, evaluate_fruits
 from pomona.eval.io import read_truth
 from pomona.io.rgbd import read_rgbd_sequence
 from pomona.pipelines import rgbd as road
+from pomona.pipelines.sequence import track_records
 from pomona.segment2d import Instance
 from pomona.synth.dataset import RGBDDatasetSpec, write_rgbd_dataset
 from pomona.voxels import voxel_groups
@@ -72,6 +73,8 @@ SETS = [
     ("d435-apple", "realsense_d435", (640, 360), "apple", ("red", "bicolor"), "sunny", 103, 3),
     ("kinect-pomegranate", "kinect_v2", None, "pomegranate", ("red",), "cloudy", 104, 3),
 ]
+# Tracking time per frame (ms) of each set run: records made, frames registered, tracks fused.
+TRACK_MS: list[float] = []
 TARGETS = {"f1": 0.95, "radius_rmse_mm": 1.5, "center_mae_mm": 3.0, "split": 0.95, "ms3d": 50.0}
 
 
@@ -111,20 +114,37 @@ def make_sets(
     return out
 
 
+def _tracked(results: list) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(centres, diameters, diameter stds) of each frame's fruits as ``pomona rgbd`` writes a
+    sequence: its fruits tracked over the frames, their sizes and centres fused."""
+    frames = [(r.name + str(k), road.fruit_records(r)) for k, r in enumerate(results)]
+    fused, _info = track_records(frames)
+    return [
+        (
+            np.array([f["center_m"] for f in recs]).reshape(-1, 3),
+            np.array([f["diameter_mm"] / 1000 for f in recs]),
+            np.array([f["diameter_std_mm"] / 1000 for f in recs]),
+        )
+        for recs in fused
+    ]
+
+
 def run_set(
     folder: Path,
     segmenter: str,
     config: road.RGBDConfig,
-    z_out: list | None = None,
+    z_out: dict | None = None,
     rng_offset: int = 0,
     learned=None,
 ):
-    """(predictions, truths, per-frame timings, frustums clustered) of one set; with ``z_out``,
-    appends (diameter error) / (stated std) of each fruit whose mask matches a truth (IoU >=
-    0.5 with the truth most of its pixels show). Frame ``i`` runs with ``rng=i + rng_offset``.
-    Other segmenter names use the segmenter object ``learned``."""
+    """(predictions, predictions of each frame alone, truths, per-frame timings, frustums
+    clustered) of one set: the predictions are the sequence's (fruits tracked over its frames,
+    their sizes and centres fused, as ``pomona rgbd`` writes them). With ``z_out``, appends to
+    its lists ``"frame"`` and ``"tracked"`` (diameter error) / (stated std) of each fruit whose
+    mask matches a truth (IoU >= 0.5 with the truth most of its pixels show). Frame ``i`` runs
+    with ``rng=i + rng_offset``. Other segmenter names use the segmenter object ``learned``."""
     names, truths, _ = read_truth(folder / "truth.json")
-    preds, times, clustered = [], [], []
+    preds, times, clustered, results, matched = [], [], [], [], []
     oracle = TruthMasks()
     for i, ref in enumerate(read_rgbd_sequence(folder)):
         fr = ref.load()
@@ -136,6 +156,7 @@ def run_set(
             fr.color, fr.depth_m, fr.intrinsics, config=config, segmenter=seg, rng=i + rng_offset
         )
         times.append(res.timings)
+        results.append(res)
         shape = fr.depth_m.shape
         preds.append(
             FramePredictions(
@@ -152,7 +173,7 @@ def run_set(
                 if segmenter == "truth"
                 else cv2.imread(str(folder / "instances" / f"{ref.name}.png"), -1)
             )
-            for f in res.fruits:
+            for j, f in enumerate(res.fruits):
                 vals, counts = np.unique(ids[f.mask], return_counts=True)
                 k = np.flatnonzero(t.ids == int(vals[np.argmax(counts)]))
                 if not len(k) or t.ignore[k[0]]:
@@ -160,10 +181,22 @@ def run_set(
                 tm = ids == t.ids[k[0]]
                 if np.count_nonzero(tm & f.mask) < 0.5 * np.count_nonzero(tm | f.mask):
                     continue
-                z_out.append((f.estimate.diameter - t.diameters[k[0]]) / f.estimate.diameter_std)
+                matched.append((i, j, t.diameters[k[0]]))
         if segmenter == "truth" and len(clustered) < 12:
             clustered += _clustered_frustums(fr, oracle.segment(None), config)
-    return preds, [truths[n] for n in names], times, clustered
+    t0 = time.perf_counter()
+    fused = _tracked(results)
+    TRACK_MS.append(1000 * (time.perf_counter() - t0) / max(len(results), 1))
+    tracked = [
+        dataclasses.replace(p, centers=c, diameters=d)
+        for p, (c, d, _s) in zip(preds, fused, strict=True)
+    ]
+    if z_out is not None:
+        for i, j, d in matched:
+            e = results[i].fruits[j].estimate
+            z_out["frame"].append((e.diameter - d) / e.diameter_std)
+            z_out["tracked"].append((fused[i][1][j] - d) / fused[i][2][j])
+    return tracked, preds, [truths[n] for n in names], times, clustered
 
 
 def _clustered_frustums(fr, instances, config) -> list[np.ndarray]:
@@ -230,26 +263,33 @@ def _relabel_small(ours: np.ndarray, theirs: np.ndarray) -> np.ndarray:
 
 
 def rng_spread(sets, config, repeats: int, first) -> str:
-    """The colour road's ALL row again with other random streams (RANSAC samples, OPTICS
-    subsets: ``rng_offset`` 1000, 2000, ...): how much of a difference between two runs is
-    chance. ``first`` is the row of the benchmark's own stream."""
-    rows = [first.overall]
+    """The colour road's ALL rows (tracked, each frame alone) again with other random streams
+    (RANSAC samples, OPTICS subsets: ``rng_offset`` 1000, 2000, ...): how much of a difference
+    between two runs is chance. ``first``: the two rows' metrics of the benchmark's own
+    stream."""
+    rows = {"": [first[0].overall], "/frame": [first[1].overall]}
     for k in range(1, repeats):
-        allp, allt = [], []
+        allp, alls, allt = [], [], []
         for _name, folder in sets:
-            p, t, _times, _cl = run_set(folder, "color", config, rng_offset=1000 * k)
+            p, single, t, _times, _cl = run_set(folder, "color", config, rng_offset=1000 * k)
             allp += p
+            alls += single
             allt += t
-        m = evaluate_fruits(allp, allt)
-        print(f"{'ALL, rng +' + str(1000 * k):<19} {'color':<14} {fmt(m)}")
-        rows.append(m.overall)
+        for mode, preds in (("", allp), ("/frame", alls)):
+            m = evaluate_fruits(preds, allt)
+            print(f"{'ALL, rng +' + str(1000 * k):<19} {'color' + mode:<14} {fmt(m)}")
+            rows[mode].append(m.overall)
     keys = ("f1", "radius_rmse_mm", "center_mae_mm")
-    arr = np.array([[getattr(g, k) for k in keys] for g in rows])
-    mean, sd = arr.mean(axis=0), arr.std(axis=0, ddof=1)
-    return (
-        f"colour road over {repeats} random streams: F1 {mean[0]:.3f} (sd {sd[0]:.3f}), radius "
-        f"RMSE {mean[1]:.2f} mm (sd {sd[1]:.2f}), centre MAE {mean[2]:.2f} mm (sd {sd[2]:.2f})"
-    )
+    out = []
+    for mode, label in (("", "tracked"), ("/frame", "each frame alone")):
+        arr = np.array([[getattr(g, k) for k in keys] for g in rows[mode]])
+        mean, sd = arr.mean(axis=0), arr.std(axis=0, ddof=1)
+        out.append(
+            f"colour road ({label}) over {repeats} random streams: F1 {mean[0]:.3f} (sd "
+            f"{sd[0]:.3f}), radius RMSE {mean[1]:.2f} mm (sd {sd[1]:.2f}), centre MAE "
+            f"{mean[2]:.2f} mm (sd {sd[2]:.2f})"
+        )
+    return "\n".join(out)
 
 
 class _Cached:
@@ -376,8 +416,12 @@ def main() -> None:
             sizing=dataclasses.replace(config.sizing, use_silhouette=False, population_prior=False),
             inlier_noise_sigmas=0.0,
         )
-        # (diameter error) / (stated std) of matched fruits, our sizing, per segmenter.
-        z: dict[str, list[float]] = {"color": [], "truth": [], "maskrcnn": [], "color+maskrcnn": []}
+        # (diameter error) / (stated std) of matched fruits, our sizing, per segmenter, of each
+        # frame alone and fused over the tracks.
+        z = {
+            k: {"frame": [], "tracked": []}
+            for k in ("color", "truth", "maskrcnn", "color+maskrcnn")
+        }
         runs = [("color", config), ("truth", config), ("paper", paper)]
         learned = {}
         if args.maskrcnn:
@@ -386,10 +430,13 @@ def main() -> None:
             learned["maskrcnn"] = MaskRCNNSegmenter(args.maskrcnn, threads=1)
             learned["color+maskrcnn"] = CombinedSegmenter(args.maskrcnn, threads=1)
             runs[1:1] = [("maskrcnn", config), ("color+maskrcnn", config)]
+        # Each segmenter's rows: the sequence's fruits (tracked over its frames, as `pomona
+        # rgbd` gives them), then "/frame": each frame's fruits measured in that frame alone.
+        # The paper's sizing is per frame only.
         for seg, cfg in runs:
-            allp, allt = [], []
+            allp, alls, allt = [], [], []
             for name, folder in sets:
-                p, t, times, cl = run_set(
+                p, single, t, times, cl = run_set(
                     folder,
                     "truth" if seg == "paper" else seg,
                     cfg,
@@ -397,17 +444,25 @@ def main() -> None:
                     learned=learned.get(seg),
                 )
                 allp += p
+                alls += single
                 allt += t
-                if seg != "paper":
-                    set_times[(name, seg)] = times
-                    frustums += cl
+                if seg == "paper":
+                    print(f"{name:<19} {seg:<14} {fmt(evaluate_fruits(single, t))}")
+                    continue
+                set_times[(name, seg)] = times
+                frustums += cl
                 print(f"{name:<19} {seg:<14} {fmt(evaluate_fruits(p, t))}")
-            m = evaluate_fruits(allp, allt)
-            results[seg] = m
+                print(f"{name:<19} {seg + '/frame':<14} {fmt(evaluate_fruits(single, t))}")
+            if seg != "paper":
+                results[seg] = m = evaluate_fruits(allp, allt)
+                print(f"{'ALL':<19} {seg:<14} {fmt(m)}")
+                seg = seg + "/frame"
+            results[seg] = m = evaluate_fruits(alls, allt)
             print(f"{'ALL':<19} {seg:<14} {fmt(m)}")
         if args.repeats > 1:
             print()
-            print(rng_spread(sets, config, args.repeats, results["color"]))
+            first = (results["color"], results["color/frame"])
+            print(rng_spread(sets, config, args.repeats, first))
         print()
         print("By occlusion class (all sets):")
         print(
@@ -456,6 +511,10 @@ def main() -> None:
             " best of 3)"
         )
         print(f"peak traced memory, one 1920x1080 frame: {peak:.0f} MiB")
+        print(
+            f"tracking over a sequence (records, registration, fusion): {np.median(TRACK_MS):.1f}"
+            f" ms per frame (median over the {len(TRACK_MS)} set runs)"
+        )
 
         t_ours, t_sk, ari, n = optics_vs_sklearn(frustums, config)
         print()
@@ -466,16 +525,20 @@ def main() -> None:
             f"per frustum, {t_sk / max(t_ours, 1e-9):.1f}x; same clusters ARI {ari:.3f}"
         )
 
-        c = results["color"].overall
-        t = results["truth"].overall
+        c, c1 = results["color"].overall, results["color/frame"].overall
+        t, t1 = results["truth"].overall, results["truth/frame"].overall
         b = results["paper"].overall
         print(
-            f"sizing vs the paper's sphere on the same true masks: radius RMSE {t.radius_rmse_mm:.2f}"
-            f" vs {b.radius_rmse_mm:.2f} mm ({b.radius_rmse_mm / t.radius_rmse_mm:.1f}x smaller), "
-            f"centre MAE {t.center_mae_mm:.2f} vs {b.center_mae_mm:.2f} mm"
+            f"sizing vs the paper's sphere on the same true masks, each frame alone: radius RMSE "
+            f"{t1.radius_rmse_mm:.2f} vs {b.radius_rmse_mm:.2f} mm "
+            f"({b.radius_rmse_mm / t1.radius_rmse_mm:.1f}x smaller), centre MAE "
+            f"{t1.center_mae_mm:.2f} vs {b.center_mae_mm:.2f} mm"
         )
         print()
-        print("Targets (colour segmenter = the road; truth masks = the 3D stages alone):")
+        print(
+            "Targets (colour segmenter = the road, its fruits tracked over the sequence; each "
+            "frame alone in brackets; truth masks = the 3D stages alone):"
+        )
 
         def verdict(ok: bool) -> str:
             return "MET" if ok else "NOT MET"
@@ -485,19 +548,22 @@ def main() -> None:
         )
         print(
             f"  radius RMSE <= 1.5 mm: {verdict(c.radius_rmse_mm <= 1.5)} "
-            f"({c.radius_rmse_mm:.2f} mm; truth masks {t.radius_rmse_mm:.2f} mm)"
+            f"({c.radius_rmse_mm:.2f} mm [{c1.radius_rmse_mm:.2f}]; truth masks "
+            f"{t.radius_rmse_mm:.2f} mm [{t1.radius_rmse_mm:.2f}])"
         )
         print(
             f"  centre MAE <= 3 mm: {verdict(c.center_mae_mm <= 3.0)} "
-            f"({c.center_mae_mm:.2f} mm; truth masks {t.center_mae_mm:.2f} mm)"
+            f"({c.center_mae_mm:.2f} mm [{c1.center_mae_mm:.2f}]; truth masks "
+            f"{t.center_mae_mm:.2f} mm [{t1.center_mae_mm:.2f}])"
         )
         for seg in learned:
             k = results[seg]
-            g = k.overall
+            g, g1 = k.overall, results[seg + "/frame"].overall
             print(
                 f"  the road with {seg}: F1 {g.f1:.3f}, radius RMSE {g.radius_rmse_mm:.2f}"
-                f" mm, centre MAE {g.center_mae_mm:.2f} mm, split {k.split_rate:.3f}"
-                f" (separation {k.separation_rate:.3f})"
+                f" mm [{g1.radius_rmse_mm:.2f}], centre MAE {g.center_mae_mm:.2f} mm "
+                f"[{g1.center_mae_mm:.2f}], split {k.split_rate:.3f} (separation "
+                f"{k.separation_rate:.3f})"
             )
         for seg, label in (
             ("truth", "true masks"),
@@ -505,14 +571,15 @@ def main() -> None:
             ("maskrcnn", "the Mask R-CNN road"),
             ("color+maskrcnn", "the colour + Mask R-CNN road"),
         ):
-            zs = np.asarray(z[seg])
-            if not len(zs):
-                continue
-            print(
-                f"  (uncertainty) diameter error / stated std on {label}: RMS "
-                f"{np.sqrt(np.mean(zs**2)):.2f}, {np.mean(np.abs(zs) < 2):.0%} within 2 std "
-                f"(n={len(zs)}; honest: RMS 1, 95 %)"
-            )
+            for mode, what in (("tracked", "tracked"), ("frame", "each frame alone")):
+                zs = np.asarray(z[seg][mode])
+                if not len(zs):
+                    continue
+                print(
+                    f"  (uncertainty) diameter error / stated std on {label}, {what}: RMS "
+                    f"{np.sqrt(np.mean(zs**2)):.2f}, {np.mean(np.abs(zs) < 2):.0%} within 2 std "
+                    f"(n={len(zs)}; honest: RMS 1, 95 %)"
+                )
         sc, st = results["color"], results["truth"]
         print(
             f"  split >= 0.95: {verdict(sc.split_rate >= 0.95)} ({sc.split_rate:.3f}; "

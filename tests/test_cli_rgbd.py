@@ -9,8 +9,10 @@ from __future__ import annotations
 import csv
 import json
 import re
+import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -127,6 +129,60 @@ def test_rerun_resumes(synth_seq, rgbd_run, capsys):
     argv = ["rgbd", synth_seq, "--out", other, "--quiet", "--diameter-range-mm", "40", "130"]
     rc, stdout, _ = _run(capsys, argv)
     assert rc == 0 and f"{N_FRAMES} done, 0 reused" in stdout
+
+
+def _truth_ids(out: Path, seq: Path) -> list[int]:
+    """The true fruit most of each record's mask shows (0: none), records in order."""
+    from pomona.io.coco import decode_rle
+
+    ids = {}
+    out_ids = []
+    for r in _fruits(out):
+        if r["frame"] not in ids:
+            ids[r["frame"]] = cv2.imread(str(seq / "instances" / f"{r['frame']}.png"), -1)
+        out_ids.append(int(np.bincount(ids[r["frame"]][decode_rle(r["mask_rle"])]).argmax()))
+    return out_ids
+
+
+def test_a_fruit_seen_in_both_frames_is_one_track_sized_over_both(synth_seq, rgbd_run, capsys):
+    out, _ = rgbd_run
+    doc = json.loads((out / "fruits.json").read_text())
+    regs = doc["tracking"]["registrations"]
+    assert len(regs) == 1 and regs[0][:2] == _names(synth_seq) and regs[0][2] >= 5
+    assert regs[0][3] < 6  # mm: the fruits' centres agree after the registration
+    recs, tids = doc["fruits"], _truth_ids(out, synth_seq)
+    truth = {
+        f["id"]: f["diameter_mm"]
+        for fr in json.loads((synth_seq / "truth.json").read_text())["frames"]
+        for f in fr["fruits"]
+    }
+    track_of: dict[int, set] = {}
+    fruit_of: dict[int, set] = {}
+    for r, t in zip(recs, tids, strict=True):
+        track_of.setdefault(t, set()).add(r["track"])
+        fruit_of.setdefault(r["track"], set()).add(t)
+    assert all(len(v) == 1 for v in track_of.values()), track_of
+    assert all(len(v) == 1 for v in fruit_of.values()), fruit_of
+    both = [(r, t) for r, t in zip(recs, tids, strict=True) if r["views"] == 2 and t > 0]
+    assert len(both) >= 10
+    # Two views are surer than one, unless they disagree beyond their uncertainties.
+    surer = [r["diameter_std_mm"] < r["view_diameter_std_mm"] for r, _t in both]
+    assert np.mean(surer) > 0.6, surer
+    fused = np.array([r["diameter_mm"] - truth[t] for r, t in both])
+    single = np.array([r["view_diameter_mm"] - truth[t] for r, t in both])
+    assert np.sqrt(np.mean(fused**2)) < np.sqrt(np.mean(single**2))
+    n_tracks = doc["tracking"]["distinct_fruits"]
+    assert n_tracks == len({r["track"] for r in recs}) < len(recs)
+    text = re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", (out / "report.html").read_text()))
+    assert f"{n_tracks} distinct fruits (tracked across frames)" in text
+    # --no-track: the same frames (reused), every record as its frame measured it.
+    alone = synth_seq.parent / "out_alone"
+    shutil.copytree(out, alone)
+    rc, stdout, _ = _run(capsys, ["rgbd", synth_seq, "--out", alone, "--quiet", "--no-track"])
+    assert rc == 0 and f"0 done, {N_FRAMES} reused" in stdout
+    doc2 = json.loads((alone / "fruits.json").read_text())
+    assert "tracking" not in doc2 and "distinct fruits" not in stdout
+    assert [r["diameter_mm"] for r in doc2["fruits"]] == [r["view_diameter_mm"] for r in recs]
 
 
 def _fruits(out: Path) -> list[dict]:
