@@ -40,6 +40,11 @@ OUTLIER_SIGMAS = 3.0
 # 0-0.3 tried on the benchmark and the held-out set, colour and true masks: 0.2 puts 93-99 % of
 # the fused errors within twice their stated uncertainty (0: 88-94 %).
 VIEW_CORRELATION = 0.2
+# Candidate pairs (fruits of similar size) the registration weighs at most: the consistency
+# graph is quadratic in them (1,000: 8 MB, a few ms).
+MAX_CANDIDATES = 1000
+# Rounds of fitting each frame's pose to the fused centres of its fruits and fusing them again.
+POSE_ROUNDS = 3
 
 
 @dataclass(frozen=True)
@@ -171,11 +176,14 @@ class Tracks:
         return int(max((t.max() + 1 for t in self.track if len(t)), default=0))
 
 
-def rigid_fit(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def rigid_fit(a: np.ndarray, b: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """(4, 4) proper rigid transform (Kabsch) that best maps points ``a`` onto ``b``, least
-    squares; ``a``, ``b``: (k, 3) float, k >= 3 not all on a line."""
-    ca, cb = a.mean(axis=0), b.mean(axis=0)
-    u, _s, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    squares (weighted by ``weights``, (k,) float, if given); ``a``, ``b``: (k, 3) float, k >= 3
+    not all on a line."""
+    w = np.ones(len(a)) if weights is None else np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    ca, cb = w @ a, w @ b
+    u, _s, vt = np.linalg.svd((a - ca).T @ ((b - cb) * w[:, None]))
     d = np.sign(np.linalg.det(vt.T @ u.T))
     rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
     out = np.eye(4)
@@ -195,27 +203,45 @@ def _size_gate(a: FrameFruits, b: FrameFruits, opts: TrackOptions) -> np.ndarray
     return dd <= opts.size_tolerance + 3.0 * sd
 
 
+def _candidates(a: FrameFruits, b: FrameFruits, gate: np.ndarray) -> np.ndarray:
+    """(c, 2) candidate pairs: fruits whose sizes agree, at most ``MAX_CANDIDATES`` (each fruit
+    of ``a`` then keeps the fruits of ``b`` closest to it in size)."""
+    cand = np.argwhere(gate)
+    if len(cand) <= MAX_CANDIDATES:
+        return cand
+    k = max(3, MAX_CANDIDATES // max(len(a), 1))
+    dd = np.where(gate, np.abs(a.diameters[:, None] - b.diameters[None, :]), np.inf)
+    nearest = np.argsort(dd, axis=1, kind="stable")[:, :k]
+    i = np.repeat(np.arange(len(a)), k)
+    j = nearest.ravel()
+    keep = gate[i, j]
+    return np.column_stack([i[keep], j[keep]])
+
+
 def _largest_consistent(cand: np.ndarray, a: FrameFruits, b: FrameFruits, tol: float):
     """Indices into ``cand`` ((c, 2) candidate pairs) of a large set whose pairwise distances
-    agree within ``tol`` in both frames: greedy cliques of the consistency graph grown from the
-    best connected candidates, the largest kept."""
+    agree within ``tol`` in both frames: greedy cliques of the consistency graph, each grown
+    from one of the best connected candidates by adding, best connected first, every candidate
+    consistent with all taken so far; the largest kept."""
     da = np.linalg.norm(a.centers[:, None] - a.centers[None], axis=-1)
     db = np.linalg.norm(b.centers[:, None] - b.centers[None], axis=-1)
     i, j = cand[:, 0], cand[:, 1]
     ok = np.abs(da[i[:, None], i[None]] - db[j[:, None], j[None]]) <= tol
     ok &= (i[:, None] != i[None]) & (j[:, None] != j[None])
     degree = ok.sum(axis=1)
+    order = np.argsort(-degree, kind="stable")
     best: list[int] = []
-    for seed in np.argsort(-degree, kind="stable")[:20]:
+    for seed in order[:20]:
         if degree[seed] < len(best):
             break
         clique = [int(seed)]
         alive = ok[seed].copy()
-        while alive.any():
-            idx = np.flatnonzero(alive)
-            pick = idx[np.argmax(ok[np.ix_(idx, idx)].sum(axis=1))]
-            clique.append(int(pick))
-            alive &= ok[pick]
+        for c in order:
+            if alive[c]:
+                clique.append(int(c))
+                alive &= ok[c]
+                if not alive.any():
+                    break
         if len(clique) > len(best):
             best = clique
     return np.array(best, dtype=int)
@@ -231,7 +257,7 @@ def register_fruits(
     if min(len(a), len(b)) < need:
         return None
     gate = _size_gate(a, b, opts)
-    cand = np.argwhere(gate)
+    cand = _candidates(a, b, gate)
     if len(cand) < need:
         return None
     core = cand[_largest_consistent(cand, a, b, opts.pair_tolerance)]
@@ -334,6 +360,43 @@ def _poses(n: int, regs: list[tuple[int, int, Registration]]) -> tuple[np.ndarra
     return pose, group
 
 
+def _fuse_centre(frames, pose, mem, used) -> tuple[np.ndarray, np.ndarray]:
+    """(centre, covariance) of one track in its group's reference frame: the information-
+    weighted mean of the views ``used`` (each view's centre uncertain along its own camera's
+    axes)."""
+    info = np.zeros((3, 3))
+    vec = np.zeros(3)
+    for (k, i), u in zip(mem, used, strict=True):
+        if not u:
+            continue
+        rot = pose[k][:3, :3]
+        inv = np.linalg.inv(rot @ np.diag(frames[k].center_std[i] ** 2) @ rot.T)
+        info += inv
+        vec += inv @ _apply(pose[k], frames[k].centers[i])
+    cov = np.linalg.inv(info)
+    return cov @ vec, cov
+
+
+def _refine_poses(frames, pose, group, fused, centres) -> np.ndarray:
+    """Each frame's pose fitted again to the fused centres of all its tracked fruits (weighted
+    by their certainty), rather than chained from one registration; a group's first frame
+    stays its reference."""
+    out = pose.copy()
+    own: dict[int, list[tuple[np.ndarray, np.ndarray, float]]] = {}
+    for (mem, used), (c_ref, _cov) in zip(fused, centres, strict=True):
+        for (k, i), u in zip(mem, used, strict=True):
+            if u:
+                w = 1.0 / float(np.sum(frames[k].center_std[i] ** 2))
+                own.setdefault(k, []).append((frames[k].centers[i], c_ref, w))
+    first = {int(g): int(np.flatnonzero(group == g)[0]) for g in np.unique(group)}
+    for k, rows in own.items():
+        if k == first[int(group[k])] or len(rows) < 3:
+            continue
+        a, b, w = (np.array(v) for v in zip(*rows, strict=True))
+        out[k] = rigid_fit(a, b, w)
+    return out
+
+
 def track_fruits(frames: list[FrameFruits], options: TrackOptions | None = None) -> Tracks:
     """Join the fruits of a sequence's frames into tracks and fuse each track's views (module
     docstring). ``frames`` in the order they were taken; a frame may have no fruits."""
@@ -364,31 +427,26 @@ def track_fruits(frames: list[FrameFruits], options: TrackOptions | None = None)
 
     out_d = [f.diameters.copy() for f in frames]
     out_ds = [f.diameter_std.copy() for f in frames]
-    out_c = [f.centers.copy() for f in frames]
-    out_cs = [f.center_std.copy() for f in frames]
     views = [np.ones(len(f), dtype=int) for f in frames]
+    fused: list[tuple[list[tuple[int, int]], np.ndarray]] = []  # (views used, ...) per track
     for mem in members:
         if len(mem) < 2:
             continue
         d = np.array([frames[k].diameters[i] for k, i in mem])
         s = np.array([frames[k].diameter_std[i] for k, i in mem])
         mean, std, used = _fuse_diameters(d, s)
-        # Centres: information-weighted in the group's reference frame.
-        info = np.zeros((3, 3))
-        vec = np.zeros(3)
-        for (k, i), u in zip(mem, used, strict=True):
-            if not u:
-                continue
-            rot = pose[k][:3, :3]
-            cov = rot @ np.diag(frames[k].center_std[i] ** 2) @ rot.T
-            inv = np.linalg.inv(cov)
-            info += inv
-            vec += inv @ _apply(pose[k], frames[k].centers[i])
-        cov_ref = np.linalg.inv(info)
-        c_ref = cov_ref @ vec
         for k, i in mem:
             out_d[k][i], out_ds[k][i] = mean, std
             views[k][i] = int(used.sum())
+        fused.append((mem, used))
+    centres = [_fuse_centre(frames, pose, mem, used) for mem, used in fused]
+    for _ in range(POSE_ROUNDS):
+        pose = _refine_poses(frames, pose, group, fused, centres)
+        centres = [_fuse_centre(frames, pose, mem, used) for mem, used in fused]
+    out_c = [f.centers.copy() for f in frames]
+    out_cs = [f.center_std.copy() for f in frames]
+    for (mem, _used), (c_ref, cov_ref) in zip(fused, centres, strict=True):
+        for k, i in mem:
             inv_pose = np.linalg.inv(pose[k])
             out_c[k][i] = _apply(inv_pose, c_ref)
             rot = inv_pose[:3, :3]
