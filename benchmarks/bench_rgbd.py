@@ -56,6 +56,7 @@ import numpy as np
 
 from pomona.eval.fruits import FramePredictions, evaluate_fruits
 from pomona.eval.io import read_truth
+from pomona.io.coco import decode_rle
 from pomona.io.rgbd import read_rgbd_sequence
 from pomona.pipelines import rgbd as road
 from pomona.pipelines.sequence import track_records
@@ -114,18 +115,21 @@ def make_sets(
     return out
 
 
-def _tracked(results: list) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(centres, diameters, diameter stds) of each frame's fruits as ``pomona rgbd`` writes a
-    sequence: its fruits tracked over the frames, their sizes and centres fused."""
-    frames = [(r.name + str(k), road.fruit_records(r)) for k, r in enumerate(results)]
-    fused, _info = track_records(frames)
+def _tracked(results: list, frames: list) -> list[list[dict]]:
+    """Each frame's fruit records as ``pomona rgbd`` writes a sequence: its fruits tracked over
+    the frames, their sizes and centres fused, and the tracked fruits a frame's segmenter
+    missed found again in its depth (after the frame's own). ``frames``: (depth, intrinsics)
+    of each frame of ``results``."""
+    recs = [(f"{r.name}{k}", road.fruit_records(r)) for k, r in enumerate(results)]
+    tracked = track_records(recs)
     return [
-        (
-            np.array([f["center_m"] for f in recs]).reshape(-1, 3),
-            np.array([f["diameter_mm"] / 1000 for f in recs]),
-            np.array([f["diameter_std_mm"] / 1000 for f in recs]),
+        tracked.refind(
+            k,
+            depth,
+            intrinsics,
+            None if results[k].depth_noise is None else 1000 * results[k].depth_noise,
         )
-        for recs in fused
+        for k, (depth, intrinsics) in enumerate(frames)
     ]
 
 
@@ -144,7 +148,7 @@ def run_set(
     mask matches a truth (IoU >= 0.5 with the truth most of its pixels show). Frame ``i`` runs
     with ``rng=i + rng_offset``. Other segmenter names use the segmenter object ``learned``."""
     names, truths, _ = read_truth(folder / "truth.json")
-    preds, times, clustered, results, matched = [], [], [], [], []
+    preds, times, clustered, results, matched, depths = [], [], [], [], [], []
     oracle = TruthMasks()
     for i, ref in enumerate(read_rgbd_sequence(folder)):
         fr = ref.load()
@@ -157,6 +161,7 @@ def run_set(
         )
         times.append(res.timings)
         results.append(res)
+        depths.append((fr.depth_m, fr.intrinsics))
         shape = fr.depth_m.shape
         preds.append(
             FramePredictions(
@@ -185,17 +190,24 @@ def run_set(
         if segmenter == "truth" and len(clustered) < 12:
             clustered += _clustered_frustums(fr, oracle.segment(None), config)
     t0 = time.perf_counter()
-    fused = _tracked(results)
+    fused = _tracked(results, depths)
     TRACK_MS.append(1000 * (time.perf_counter() - t0) / max(len(results), 1))
-    tracked = [
-        dataclasses.replace(p, centers=c, diameters=d)
-        for p, (c, d, _s) in zip(preds, fused, strict=True)
-    ]
+    tracked = []
+    for p, recs in zip(preds, fused, strict=True):
+        extra = [decode_rle(r["mask_rle"]) for r in recs[len(p.scores) :]]
+        tracked.append(
+            FramePredictions(
+                scores=np.array([r["score"] for r in recs]),
+                centers=np.array([r["center_m"] for r in recs]).reshape(-1, 3),
+                diameters=np.array([r["diameter_mm"] / 1000 for r in recs]),
+                masks=np.concatenate([p.masks, np.array(extra, dtype=bool).reshape(-1, *p.masks.shape[1:])]),
+            )
+        )
     if z_out is not None:
         for i, j, d in matched:
-            e = results[i].fruits[j].estimate
+            e, r = results[i].fruits[j].estimate, fused[i][j]
             z_out["frame"].append((e.diameter - d) / e.diameter_std)
-            z_out["tracked"].append((fused[i][1][j] - d) / fused[i][2][j])
+            z_out["tracked"].append((r["diameter_mm"] / 1000 - d) / (r["diameter_std_mm"] / 1000))
     return tracked, preds, [truths[n] for n in names], times, clustered
 
 
@@ -512,8 +524,8 @@ def main() -> None:
         )
         print(f"peak traced memory, one 1920x1080 frame: {peak:.0f} MiB")
         print(
-            f"tracking over a sequence (records, registration, fusion): {np.median(TRACK_MS):.1f}"
-            f" ms per frame (median over the {len(TRACK_MS)} set runs)"
+            "tracking over a sequence (records, registration, fusion, fruits found again): "
+            f"{np.median(TRACK_MS):.1f} ms per frame (median over the {len(TRACK_MS)} set runs)"
         )
 
         t_ours, t_sk, ari, n = optics_vs_sklearn(frustums, config)

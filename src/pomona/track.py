@@ -25,7 +25,7 @@ Units: metres; camera frames (OpenCV).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -116,6 +116,10 @@ class TrackOptions:
             their combined uncertainty, metres.
         max_rms: registrations whose matched centres are further apart than this (RMS) are
             refused, metres.
+        refind: find tracked fruits again in frames whose segmenter missed them
+            (:func:`refind_fruits`); ``refind_tolerance`` (metres), ``refind_min_frames``,
+            ``refind_min_pixels``, ``refind_min_fraction`` and ``refind_max_claimed`` are its
+            limits.
     """
 
     window: int = 5
@@ -125,18 +129,53 @@ class TrackOptions:
     match_distance: float = 0.025
     size_tolerance: float = 0.005
     max_rms: float = 0.012
+    refind: bool = True
+    refind_tolerance: float = 0.015
+    refind_min_frames: int = 2
+    refind_min_pixels: int = 30
+    refind_min_fraction: float = 0.1
+    refind_max_claimed: float = 0.3
 
     def __post_init__(self) -> None:
         if int(self.window) != self.window or self.window < 1:
             raise InputError(f"window must be a positive whole number, got {self.window!r}")
         if int(self.min_pairs) != self.min_pairs or self.min_pairs < 3:
             raise InputError(f"min_pairs must be a whole number >= 3, got {self.min_pairs!r}")
-        for k in ("pair_tolerance", "match_distance", "size_tolerance", "max_rms"):
+        for k in (
+            "pair_tolerance",
+            "match_distance",
+            "size_tolerance",
+            "max_rms",
+            "refind_tolerance",
+        ):
             v = getattr(self, k)
             if not (np.isfinite(v) and v > 0):
                 raise InputError(f"{k} must be a positive distance in metres, got {v!r}")
-        if not 0 <= self.min_shared <= 1:
-            raise InputError(f"min_shared must be in [0, 1], got {self.min_shared!r}")
+        for k in ("min_shared", "refind_min_fraction", "refind_max_claimed"):
+            if not 0 <= getattr(self, k) <= 1:
+                raise InputError(f"{k} must be in [0, 1], got {getattr(self, k)!r}")
+
+
+@dataclass(frozen=True)
+class FusedFruit:
+    """One fruit seen in several frames, fused.
+
+    Attributes:
+        center: (3,) float centre in its group's reference frame, metres.
+        center_cov: (3, 3) float its covariance, m^2.
+        diameter: fused diameter, metres; ``diameter_std`` its standard uncertainty.
+        group: the registered group of its frames.
+        frames: the frames (indices) that measured it.
+        views: the frames its diameter was fused from (outliers left out).
+    """
+
+    center: np.ndarray
+    center_cov: np.ndarray
+    diameter: float
+    diameter_std: float
+    group: int
+    frames: tuple[int, ...]
+    views: int
 
 
 @dataclass(frozen=True)
@@ -158,6 +197,7 @@ class Tracks:
         group: (K,) int registered group of each frame (frames of different groups share no
             fruit).
         registrations: ``(a, b, Registration)`` of every pair of frames registered.
+        fused: per track seen in two frames or more, :class:`FusedFruit`, by track id.
     """
 
     track: tuple[np.ndarray, ...]
@@ -169,6 +209,7 @@ class Tracks:
     pose: np.ndarray
     group: np.ndarray
     registrations: tuple[tuple[int, int, Registration], ...]
+    fused: dict[int, FusedFruit] = field(default_factory=dict)
 
     @property
     def n_tracks(self) -> int:
@@ -451,6 +492,18 @@ def track_fruits(frames: list[FrameFruits], options: TrackOptions | None = None)
             out_c[k][i] = _apply(inv_pose, c_ref)
             rot = inv_pose[:3, :3]
             out_cs[k][i] = np.sqrt(np.diag(rot @ cov_ref @ rot.T))
+    by_track = {}
+    for (mem, used), (c_ref, cov_ref) in zip(fused, centres, strict=True):
+        k0, i0 = mem[0]
+        by_track[int(track[k0][i0])] = FusedFruit(
+            c_ref,
+            cov_ref,
+            float(out_d[k0][i0]),
+            float(out_ds[k0][i0]),
+            int(group[k0]),
+            tuple(k for k, _i in mem),
+            int(used.sum()),
+        )
     return Tracks(
         tuple(track),
         tuple(views),
@@ -461,4 +514,99 @@ def track_fruits(frames: list[FrameFruits], options: TrackOptions | None = None)
         pose,
         group,
         tuple(regs),
+        by_track,
     )
+
+
+@dataclass(frozen=True)
+class Refound:
+    """A tracked fruit found again in a frame whose segmenter missed it.
+
+    Attributes:
+        track: its track id.
+        center: (3,) float centre in this frame's camera frame, metres; ``center_std`` (3,)
+            its uncertainty along the camera's axes.
+        diameter: the track's diameter, metres; ``diameter_std`` its uncertainty.
+        mask: (H, W) bool the pixels where the depth lies on the fruit's front surface.
+        visible_fraction: those pixels' share of the fruit's projected disc.
+    """
+
+    track: int
+    center: np.ndarray
+    center_std: np.ndarray
+    diameter: float
+    diameter_std: float
+    mask: np.ndarray
+    visible_fraction: float
+
+
+def front_surface_mask(
+    depth_m: np.ndarray, intrinsics, center: np.ndarray, radius: float, tolerance: float
+) -> tuple[np.ndarray, int]:
+    """(mask, disc pixels) of a sphere in a frame: ``mask`` (H, W) bool the pixels whose ray
+    meets the sphere (centre (3,) camera frame, radius, metres) and whose depth lies within
+    ``tolerance`` of its front surface (what of it the camera sees); the disc count is of all
+    pixels whose ray meets it."""
+    h, w = depth_m.shape
+    mask = np.zeros((h, w), dtype=bool)
+    c = np.asarray(center, dtype=float)
+    if not c[2] > radius:
+        return mask, 0
+    k = intrinsics
+    u, v = k.fx * c[0] / c[2] + k.cx, k.fy * c[1] / c[2] + k.cy
+    half = 1.05 * max(k.fx, k.fy) * radius / np.sqrt(c[2] ** 2 - radius**2) + 1
+    x0, x1 = max(0, int(u - half)), min(w, int(u + half) + 2)
+    y0, y1 = max(0, int(v - half)), min(h, int(v + half) + 2)
+    if x0 >= x1 or y0 >= y1:
+        return mask, 0
+    xs, ys = np.meshgrid(np.arange(x0, x1), np.arange(y0, y1))
+    ray = np.stack([(xs - k.cx) / k.fx, (ys - k.cy) / k.fy, np.ones(xs.shape)], axis=-1)
+    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+    b = ray @ c
+    disc = b**2 - (c @ c - radius**2)
+    inside = disc > 0
+    z_front = (b - np.sqrt(np.where(inside, disc, 0.0))) * ray[..., 2]
+    z = depth_m[y0:y1, x0:x1]
+    with np.errstate(invalid="ignore"):
+        mask[y0:y1, x0:x1] = inside & (z > 0) & (np.abs(z - z_front) <= tolerance)
+    return mask, int(inside.sum())
+
+
+def refind_fruits(
+    tracks: Tracks,
+    frame: int,
+    depth_m: np.ndarray,
+    intrinsics,
+    claimed: np.ndarray,
+    options: TrackOptions | None = None,
+    depth_noise: float | None = None,
+) -> list[Refound]:
+    """The tracked fruits that frame ``frame`` should show but its fruits do not hold, found
+    in its depth: the track's sphere, moved into the frame by its pose, is visible where the
+    measured depth lies on its front surface (within ``options.refind_tolerance`` or three
+    times the frame's ``depth_noise``, metres). A fruit is found again when the track has
+    ``options.refind_min_frames`` frames or more, and at least ``options.refind_min_pixels``
+    pixels and ``options.refind_min_fraction`` of its disc show it, at most
+    ``options.refind_max_claimed`` of them held by the frame's fruits (``claimed``, (H, W)
+    bool). Frames registered to no other find nothing."""
+    opts = options or TrackOptions()
+    present = set(int(t) for t in tracks.track[frame])
+    tol = max(opts.refind_tolerance, 3.0 * (depth_noise or 0.0))
+    inv = np.linalg.inv(tracks.pose[frame])
+    out = []
+    for tid, f in sorted(tracks.fused.items()):
+        if tid in present or f.group != tracks.group[frame]:
+            continue
+        if len(f.frames) < opts.refind_min_frames:
+            continue
+        c = _apply(inv, f.center)
+        mask, n_disc = front_surface_mask(depth_m, intrinsics, c, f.diameter / 2, tol)
+        n = int(mask.sum())
+        if n < opts.refind_min_pixels or n < opts.refind_min_fraction * n_disc:
+            continue
+        if np.count_nonzero(mask & claimed) > opts.refind_max_claimed * n:
+            continue
+        rot = inv[:3, :3]
+        std = np.sqrt(np.diag(rot @ f.center_cov @ rot.T))
+        out.append(Refound(tid, c, std, f.diameter, f.diameter_std, mask, n / n_disc))
+    return out

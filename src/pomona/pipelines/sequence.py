@@ -41,7 +41,7 @@ import numpy as np
 from pomona.errors import InputError, PomonaError
 from pomona.grading import size_class
 from pomona.io.atomic import write_json_atomic
-from pomona.io.coco import decode_rle
+from pomona.io.coco import decode_rle, encode_rle
 from pomona.io.pointcloud import label_colors, merge_meshes, sphere_mesh, write_ply
 from pomona.io.results import to_jsonable, write_results
 from pomona.io.rgbd import RGBDFrame, RGBDFrameRef
@@ -50,7 +50,7 @@ from pomona.report.overlay import draw_fruits, save_rgb_png
 from pomona.report.run import write_run_report
 from pomona.segment2d import make_segmenter
 from pomona.sizing import size_confidence
-from pomona.track import FrameFruits, TrackOptions, track_fruits
+from pomona.track import FrameFruits, TrackOptions, Tracks, refind_fruits, track_fruits
 
 log = logging.getLogger(__name__)
 
@@ -247,15 +247,80 @@ def _frame_fruits(records: list[dict]) -> tuple[FrameFruits, np.ndarray]:
     return FrameFruits(np.array(c), np.array(d), np.array(ds), np.array(cs)), np.array(keep)
 
 
+@dataclass(frozen=True)
+class TrackedRecords:
+    """A sequence's fruit records after tracking.
+
+    Attributes:
+        records: per frame (in the order given), its records with their tracks' fused values.
+        info: the ``tracking`` entry of ``fruits.json``: the options, ``distinct_fruits``,
+            ``registrations`` (``[frame_a, frame_b, fruits matched, RMS mm]``) and per frame
+            its registered ``group`` and camera-to-group-reference ``pose``.
+        tracks: the tracks themselves (:class:`pomona.track.Tracks`).
+        options: the options they were made with.
+    """
+
+    records: list[list[dict]]
+    info: dict
+    tracks: Tracks
+    options: TrackOptions
+
+    def refind(self, k: int, depth_m: np.ndarray, intrinsics, depth_noise_mm=None) -> list[dict]:
+        """Frame ``k``'s records and, after them, those of the tracked fruits found again in
+        its depth (:func:`pomona.track.refind_fruits`; ``method`` "track", ``views`` the
+        track's, its score the track's mean times the share of the fruit seen)."""
+        recs = self.records[k]
+        if not self.options.refind:
+            return recs
+        claimed = np.zeros(depth_m.shape, dtype=bool)
+        for r in recs:
+            claimed |= decode_rle(r["mask_rle"])
+        noise = None if depth_noise_mm is None else depth_noise_mm / 1000
+        found = refind_fruits(
+            self.tracks, k, depth_m, intrinsics, claimed, self.options, depth_noise=noise
+        )
+        if not found:
+            return recs
+        seen: dict[int, list[dict]] = {}
+        for frame in self.records:
+            for r in frame:
+                seen.setdefault(r["track"], []).append(r)
+        out = list(recs)
+        for f in found:
+            others = seen[f.track + 1]
+            ys, xs = np.nonzero(f.mask)
+            d, ds = f.diameter * 1000, f.diameter_std * 1000
+            box = [float(v) for v in (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)]
+            out.append(
+                {
+                    "frame": self.info["frame_names"][k],
+                    "id": len(out) + 1,
+                    "label": others[0].get("label", "fruit"),
+                    "center_m": [float(v) for v in f.center],
+                    "center_std_mm": [float(v) * 1000 for v in f.center_std],
+                    "diameter_mm": d,
+                    "diameter_std_mm": ds,
+                    "radius_mm": d / 2,
+                    "score": float(np.mean([r["score"] for r in others])) * f.visible_fraction,
+                    "confidence": float(size_confidence(ds, d)),
+                    "box_xyxy": box,
+                    "n_points": len(xs),
+                    "visible_fraction": f.visible_fraction,
+                    "method": "track",
+                    "size_class": size_class(d),
+                    "mask_rle": encode_rle(f.mask),
+                    "track": f.track + 1,
+                    "views": others[0]["views"],
+                }
+            )
+        return out
+
+
 def track_records(
     frames: list[tuple[str, list[dict]]], options: TrackOptions | None = None
-) -> tuple[list[list[dict]], dict]:
+) -> TrackedRecords:
     """Join the fruit records of a sequence's frames (``(name, records)`` in the order taken)
-    into tracks and give each record its track's fused values (module docstring).
-
-    Returns the new records per frame and the ``tracking`` entry of ``fruits.json``: the
-    options, ``distinct_fruits``, ``registrations`` (``[frame_a, frame_b, fruits matched, RMS
-    mm]``) and per frame its registered ``group`` and camera-to-group-reference ``pose``."""
+    into tracks and give each record its track's fused values (module docstring)."""
     opts = options or TrackOptions()
     parts = [_frame_fruits(recs) for _name, recs in frames]
     tracks = track_fruits([p[0] for p in parts], opts)
@@ -289,6 +354,7 @@ def track_records(
         out.append(new)
     names = [name for name, _ in frames]
     info = {
+        "frame_names": names,
         "options": to_jsonable(dataclasses.asdict(opts)),
         "distinct_fruits": next_id,
         "registrations": [
@@ -299,7 +365,7 @@ def track_records(
             for k in range(len(frames))
         },
     }
-    return out, info
+    return TrackedRecords(out, info, tracks, opts)
 
 
 def run_sequence(
@@ -395,17 +461,25 @@ def run_sequence(
     n_tracks = None
     if track is not False:
         opts = track if isinstance(track, TrackOptions) else TrackOptions()
-        fused, extra["tracking"] = track_records([(n, r) for _i, n, r in per_frame], opts)
-        n_tracks = extra["tracking"]["distinct_fruits"]
-        for (i, name, old), new in zip(per_frame, fused, strict=True):
-            if [_label(r) for r in old] != [_label(r) for r in new]:
+        tracked = track_records([(n, r) for _i, n, r in per_frame], opts)
+        extra["tracking"] = tracked.info
+        n_tracks = tracked.info["distinct_fruits"]
+        groups = {t.group for t in tracked.tracks.fused.values()}
+        fused = []
+        for k, (i, name, old) in enumerate(per_frame):
+            new = tracked.records[k]
+            refind = opts.refind and int(tracked.tracks.group[k]) in groups
+            if refind or [_label(r) for r in old] != [_label(r) for r in new]:
                 item = frames[i]
                 try:
-                    color = item.load().color if isinstance(item, RGBDFrameRef) else item.color
+                    frame = item.load() if isinstance(item, RGBDFrameRef) else item
                 except PomonaError as exc:  # it was read before; the overlay keeps its labels
-                    log.warning("frame %s: overlay not redrawn: %s", name, exc)
-                    continue
-                _write_overlay(out, name, color, new)
+                    log.warning("frame %s: not read again for the tracks: %s", name, exc)
+                else:
+                    if refind:
+                        new = tracked.refind(k, frame.depth_m, frame.intrinsics, noise.get(name))
+                    _write_overlay(out, name, frame.color, new)
+            fused.append(new)
         per_frame = [(i, n, r) for (i, n, _old), r in zip(per_frame, fused, strict=True)]
     records = [r for _i, _n, recs in per_frame for r in recs]
     write_results(out, records, options=options, extra=extra)
