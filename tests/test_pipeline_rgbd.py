@@ -197,3 +197,68 @@ def test_a_yellow_fruit_and_the_red_one_behind_it_are_two(tmp_path):
         k = int(np.flatnonzero(truth.ids == tid)[0])
         err_mm = abs(res.fruits[best].estimate.diameter - truth.diameters[k]) * 1000
         assert err_mm < 3.0, (tid, err_mm)  # measured 0.9 and 0.5 mm; merged, 26 mm
+
+
+def test_a_sequence_fuses_each_fruit_over_its_frames_and_finds_missed_ones_again(tmp_path):
+    """Three frames of one tree; the third frame's segmenter misses its three largest fruits.
+    Tracked, the sizes improve on each frame's own, and the missed fruits come back from their
+    tracks where the third frame's depth shows them."""
+    from pomona.io.coco import decode_rle
+    from pomona.pipelines.rgbd import fruit_records
+    from pomona.pipelines.sequence import track_records
+
+    root = _red_scene(
+        tmp_path / "seq", frames=3, sensor="kinect_v2", seed=12, distances_m=(1.0, 1.1, 1.2)
+    )
+    _names, truths, _ = read_truth(root / "truth.json")
+    frames, ids_of, dropped = [], [], []
+    for i, ref in enumerate(read_rgbd_sequence(root)):
+        fr = ref.load()
+        ids = cv2.imread(str(root / "instances" / f"{ref.name}.png"), cv2.IMREAD_UNCHANGED)
+        seg_ids = ids.copy()
+        if i == 2:
+            k, n = np.unique(ids[ids > 0], return_counts=True)
+            dropped = [int(x) for x in k[np.argsort(-n)[:3]]]
+            seg_ids[np.isin(ids, dropped)] = 0
+        res = process_frame(
+            fr.color, fr.depth_m, fr.intrinsics, segmenter=TruthMasks(seg_ids), rng=i
+        )
+        frames.append((fr, res))
+        ids_of.append(ids)
+    tracked = track_records(
+        [(r.name + str(i), fruit_records(r)) for i, (_f, r) in enumerate(frames)]
+    )
+    fr2, res2 = frames[2]
+    recs = tracked.refind(2, fr2.depth_m, fr2.intrinsics, 1000 * res2.depth_noise)
+    new = recs[len(tracked.records[2]) :]
+    assert {r["method"] for r in new} == {"track"}
+
+    def fruit(k, r):  # the true fruit most of a record's mask shows
+        return int(np.bincount(ids_of[k][decode_rle(r["mask_rle"])]).argmax())
+
+    # The dropped fruits the first two frames both found (two of the three here; the third
+    # hides in frame 0) have tracks; each comes back once.
+    seen = [{fruit(k, r) for r in tracked.records[k]} for k in (0, 1)]
+    expected = set(dropped) & seen[0] & seen[1]
+    assert len(expected) >= 2 and sorted(fruit(2, r) for r in new) == sorted(expected)
+    truth = truths[_names[2]]
+    for r in new:
+        mask = decode_rle(r["mask_rle"])
+        tid = fruit(2, r)
+        tm = ids_of[2] == tid
+        assert np.count_nonzero(tm & mask) > 0.5 * np.count_nonzero(tm | mask)
+        k = int(np.flatnonzero(truth.ids == tid)[0])
+        assert abs(r["diameter_mm"] - 1000 * truth.diameters[k]) < 3.0
+        assert np.linalg.norm(np.array(r["center_m"]) - truth.centers[k]) < 0.005
+    # Fused sizes are better than each frame's own (the same records, their own values kept).
+    fused, own = [], []
+    for k_frame, (rs, name) in enumerate(zip(tracked.records, _names, strict=True)):
+        t = truths[name]
+        for r in rs:
+            tid = fruit(k_frame, r)
+            k = np.flatnonzero(t.ids == tid)
+            if tid and len(k):
+                fused.append(r["diameter_mm"] - 1000 * t.diameters[k[0]])
+                own.append(r["view_diameter_mm"] - 1000 * t.diameters[k[0]])
+    # Measured 3.4 against 4.0 mm (diameter RMS): three frames, a fruit in two or three.
+    assert np.sqrt(np.mean(np.square(fused))) < 0.92 * np.sqrt(np.mean(np.square(own)))

@@ -11,8 +11,17 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from pomona.camera import CameraIntrinsics
 from pomona.errors import InputError
-from pomona.track import FrameFruits, TrackOptions, register_fruits, rigid_fit, track_fruits
+from pomona.track import (
+    FrameFruits,
+    TrackOptions,
+    front_surface_mask,
+    refind_fruits,
+    register_fruits,
+    rigid_fit,
+    track_fruits,
+)
 
 DIAM_SD = 0.002
 CENTER_SD = np.array([0.0015, 0.0015, 0.003])
@@ -173,3 +182,76 @@ def test_frames_without_fruits_and_bad_input():
     for bad in ({"window": 0}, {"min_pairs": 2}, {"match_distance": -1.0}, {"min_shared": 2}):
         with pytest.raises(InputError):
             TrackOptions(**bad)
+
+
+CAM = CameraIntrinsics(width=320, height=240, fx=300.0, fy=300.0, cx=160.0, cy=120.0)
+
+
+def _render(spheres, walls=()):
+    """(H, W) depth of spheres ((centre, radius), camera frame) before a background at 3 m,
+    and walls (x0, x1, y0, y1, z): rectangles of pixels at depth z in front of everything."""
+    xs, ys = np.meshgrid(np.arange(CAM.width), np.arange(CAM.height))
+    ray = np.stack([(xs - CAM.cx) / CAM.fx, (ys - CAM.cy) / CAM.fy, np.ones(xs.shape)], -1)
+    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+    depth = np.full(xs.shape, 3.0)
+    for c, r in spheres:
+        b = ray @ c
+        disc = b**2 - (c @ c - r * r)
+        t = b - np.sqrt(np.where(disc > 0, disc, 0))
+        z = np.where(disc > 0, t * ray[..., 2], np.inf)
+        depth = np.minimum(depth, z)
+    for x0, x1, y0, y1, z in walls:
+        depth[y0:y1, x0:x1] = z
+    return depth
+
+
+def test_front_surface_mask_is_what_the_camera_sees_of_a_sphere():
+    c, r = np.array([0.0, 0.0, 1.0]), 0.04
+    full, n_disc = front_surface_mask(_render([(c, r)]), CAM, c, r, 0.01)
+    # The disc of a 4 cm sphere at 1 m: pi (300 * 0.04 / sqrt(1 - 0.04^2))^2 = 453 pixels.
+    assert n_disc == pytest.approx(453, rel=0.05) and full.sum() == pytest.approx(n_disc, rel=0.02)
+    half, _ = front_surface_mask(_render([(c, r)], [(0, 160, 0, 240, 0.5)]), CAM, c, r, 0.01)
+    assert half.sum() == pytest.approx(n_disc / 2, rel=0.08) and not half[:, :158].any()
+    gone, _ = front_surface_mask(np.full((240, 320), 3.0), CAM, c, r, 0.01)
+    assert not gone.any()
+    behind, n = front_surface_mask(_render([(c, r)]), CAM, -c, r, 0.01)
+    assert n == 0 and not behind.any()
+
+
+def test_a_tracked_fruit_the_segmenter_missed_is_found_again_where_the_depth_shows_it():
+    rng = np.random.default_rng(6)
+    centres = np.array([[x, y, 1.1] for x in (-0.2, 0.0, 0.2) for y in (-0.15, 0.0, 0.15)])
+    centres[:, 2] += rng.uniform(-0.05, 0.05, len(centres))
+    diam = rng.uniform(0.065, 0.09, len(centres))
+    poses = [np.eye(4), _pose(rng, 8, 0.05), _pose(rng, 8, 0.05)]
+    cams = [centres @ p[:3, :3].T + p[:3, 3] for p in poses]
+    views = []
+    for k, cam in enumerate(cams):
+        seen = np.arange(len(cam)) if k < 2 else np.arange(2, len(cam))  # frame 2 misses 0, 1
+        views.append(
+            FrameFruits(cam[seen] + rng.normal(size=(len(seen), 3)) * 0.001, diam[seen],
+                        np.full(len(seen), 0.002), np.full((len(seen), 3), 0.002))
+        )  # fmt: skip
+    tr = track_fruits(views)
+    # Fruit 1 is behind a leaf in frame 2; fruit 0 shows.
+    u, v = CAM.project(cams[2][1:2])[0]
+    wall = (int(u) - 30, int(u) + 30, int(v) - 30, int(v) + 30, 0.6)
+    depth = _render([(c, d / 2) for c, d in zip(cams[2], diam, strict=True)], [wall])
+    claimed = np.zeros(depth.shape, dtype=bool)
+    for c in cams[2][2:]:
+        m, _ = front_surface_mask(depth, CAM, c, 0.04, 0.01)
+        claimed |= m
+    found = refind_fruits(tr, 2, depth, CAM, claimed)
+    assert len(found) == 1
+    f = found[0]
+    assert f.track == tr.track[0][0]
+    assert np.linalg.norm(f.center - cams[2][0]) < 0.004
+    assert f.diameter == pytest.approx(diam[0], abs=0.002) and f.visible_fraction > 0.9
+    truth, _ = front_surface_mask(depth, CAM, cams[2][0], diam[0] / 2, 0.01)
+    assert np.count_nonzero(f.mask & truth) > 0.9 * np.count_nonzero(f.mask | truth)
+    # Nothing is found again in a frame that holds every tracked fruit, where the frame's
+    # fruits already hold the pixels, or for tracks of fewer frames than asked.
+    all_there = _render([(c, d / 2) for c, d in zip(cams[0], diam, strict=True)])
+    assert refind_fruits(tr, 0, all_there, CAM, np.zeros(depth.shape, dtype=bool)) == []
+    assert refind_fruits(tr, 2, depth, CAM, claimed | f.mask) == []
+    assert refind_fruits(tr, 2, depth, CAM, claimed, TrackOptions(refind_min_frames=3)) == []

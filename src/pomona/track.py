@@ -17,6 +17,10 @@ than about a diameter, so that a registered centre is matched without doubt.
   it exceeds what the views state), and its centre the information-weighted mean of the views'
   centres in the common frame, returned in each frame's own camera frame.
 
+* :func:`refind_fruits`: a tracked fruit that a frame's segmenter missed (hidden behind
+  leaves, merged into a neighbour's mask) is found again there, where the frame's depth lies on
+  the front surface of the track's sphere moved into the frame.
+
 Frames that share too few fruits (other trees, a jump of the camera) are not registered; their
 fruits keep their own measurements.
 
