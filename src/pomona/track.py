@@ -592,7 +592,8 @@ def refind_fruits(
     ``options.refind_min_frames`` frames or more, and at least ``options.refind_min_pixels``
     pixels and ``options.refind_min_fraction`` of its disc show it, at most
     ``options.refind_max_claimed`` of them held by the frame's fruits (``claimed``, (H, W)
-    bool). Frames registered to no other find nothing."""
+    bool), and it was seen within ``options.window`` frames of this one. Frames registered to
+    no other find nothing."""
     opts = options or TrackOptions()
     present = set(int(t) for t in tracks.track[frame])
     tol = max(opts.refind_tolerance, 3.0 * (depth_noise or 0.0))
@@ -602,6 +603,8 @@ def refind_fruits(
         if tid in present or f.group != tracks.group[frame]:
             continue
         if len(f.frames) < opts.refind_min_frames:
+            continue
+        if min(abs(k - frame) for k in f.frames) > opts.window:  # long since out of view
             continue
         c = _apply(inv, f.center)
         mask, n_disc = front_surface_mask(depth_m, intrinsics, c, f.diameter / 2, tol)

@@ -258,12 +258,14 @@ class TrackedRecords:
             its registered ``group`` and camera-to-group-reference ``pose``.
         tracks: the tracks themselves (:class:`pomona.track.Tracks`).
         options: the options they were made with.
+        by_track: the records of each track (by its ``track`` number).
     """
 
     records: list[list[dict]]
     info: dict
     tracks: Tracks
     options: TrackOptions
+    by_track: dict[int, list[dict]]
 
     def refind(self, k: int, depth_m: np.ndarray, intrinsics, depth_noise_mm=None) -> list[dict]:
         """Frame ``k``'s records and, after them, those of the tracked fruits found again in
@@ -281,13 +283,9 @@ class TrackedRecords:
         )
         if not found:
             return recs
-        seen: dict[int, list[dict]] = {}
-        for frame in self.records:
-            for r in frame:
-                seen.setdefault(r["track"], []).append(r)
         out = list(recs)
         for f in found:
-            others = seen[f.track + 1]
+            others = self.by_track[f.track + 1]
             ys, xs = np.nonzero(f.mask)
             d, ds = f.diameter * 1000, f.diameter_std * 1000
             box = [float(v) for v in (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)]
@@ -365,7 +363,11 @@ def track_records(
             for k in range(len(frames))
         },
     }
-    return TrackedRecords(out, info, tracks, opts)
+    by_track: dict[int, list[dict]] = {}
+    for frame in out:
+        for r in frame:
+            by_track.setdefault(r["track"], []).append(r)
+    return TrackedRecords(out, info, tracks, opts, by_track)
 
 
 def run_sequence(
