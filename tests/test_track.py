@@ -179,7 +179,8 @@ def test_frames_without_fruits_and_bad_input():
         FrameFruits([[0, 0, 1]], [0.07], [0.0], [[0.001] * 3])
     with pytest.raises(InputError, match="positive"):
         FrameFruits([[0, 0, 1]], [0.07], [0.001], [[0.001, 0, 0.001]])
-    for bad in ({"window": 0}, {"min_pairs": 2}, {"match_distance": -1.0}, {"min_shared": 2}):
+    for bad in ({"window": 0}, {"min_pairs": 2}, {"match_distance": -1.0}, {"min_shared": 2},
+                {"refind_min_frames": 1}, {"refind_max_claimed": 1.5}):  # fmt: skip
         with pytest.raises(InputError):
             TrackOptions(**bad)
 

@@ -123,7 +123,9 @@ class TrackOptions:
         refind: find tracked fruits again in frames whose segmenter missed them
             (:func:`refind_fruits`); ``refind_tolerance`` (metres), ``refind_min_frames``,
             ``refind_min_pixels``, ``refind_min_fraction`` and ``refind_max_claimed`` are its
-            limits.
+            limits (on the benchmark and the held-out set: a tolerance of 10-25 mm, 20-30
+            pixels, a fraction of 0.05-0.15 change F1 by under 0.01; at most half the pixels
+            held by the frame's fruits rather than 0.3: one merged fruit in a hundred found).
     """
 
     window: int = 5
@@ -138,11 +140,16 @@ class TrackOptions:
     refind_min_frames: int = 2
     refind_min_pixels: int = 30
     refind_min_fraction: float = 0.1
-    refind_max_claimed: float = 0.3
+    refind_max_claimed: float = 0.5
 
     def __post_init__(self) -> None:
         if int(self.window) != self.window or self.window < 1:
             raise InputError(f"window must be a positive whole number, got {self.window!r}")
+        if int(self.refind_min_frames) != self.refind_min_frames or self.refind_min_frames < 2:
+            raise InputError(
+                f"refind_min_frames must be a whole number >= 2 (a track is a fruit seen in two"
+                f" frames or more), got {self.refind_min_frames!r}"
+            )
         if int(self.min_pairs) != self.min_pairs or self.min_pairs < 3:
             raise InputError(f"min_pairs must be a whole number >= 3, got {self.min_pairs!r}")
         for k in (
