@@ -7,19 +7,20 @@ between two fruits are the same in every frame that sees both, and no two fruits
 than about a diameter, so that a registered centre is matched without doubt.
 
 * :func:`register_fruits`: the rigid motion between two frames from their fruits' centres and
-  diameters alone (no poses, no image features): candidate pairs of similar size, the largest
-  set of them whose mutual distances agree (a greedy maximum clique of the consistency graph),
-  then the Kabsch fit and one-to-one matching refined on all fruits.
+  diameters alone (no poses, no image features): candidate pairs of similar size, a large set of
+  them whose mutual distances agree (greedy cliques of the consistency graph), then the Kabsch
+  fit and one-to-one matching by position refined on all fruits.
 * :func:`track_fruits`: every frame registered to the ones just before it, matched fruits joined
-  into tracks (one fruit per frame at most), each frame's pose in the sequence's first frame.
-* Each track's diameter is the inverse-variance mean of its views (views more than
-  ``OUTLIER_SIGMAS`` off left out, the spread between the views widening the uncertainty where
-  it exceeds what the views state), and its centre the information-weighted mean of the views'
-  centres in the common frame, returned in each frame's own camera frame.
-
-* :func:`refind_fruits`: a tracked fruit that a frame's segmenter missed (hidden behind
-  leaves, merged into a neighbour's mask) is found again there, where the frame's depth lies on
-  the front surface of the track's sphere moved into the frame.
+  into tracks (one fruit per frame at most). Each track's diameter is the inverse-variance mean
+  of its views (views more than ``OUTLIER_SIGMAS`` off left out; its uncertainty that of views
+  whose errors are partly shared, ``VIEW_CORRELATION``, and wider where they scatter more than
+  they state), its centre the information-weighted mean of the views' centres in the group's
+  first frame; each frame's pose, chained from the registrations, is fitted again to the fused
+  centres of all its fruits (``POSE_ROUNDS``). The fused values are returned in each frame's own
+  camera frame.
+* :func:`refind_fruits`: a tracked fruit that a frame's segmenter missed (hidden behind leaves,
+  merged into a neighbour's mask) is found again there, where the frame's depth lies on the
+  front surface of the track's sphere moved into the frame.
 
 Frames that share too few fruits (other trees, a jump of the camera) are not registered; their
 fruits keep their own measurements.
