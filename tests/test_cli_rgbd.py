@@ -183,6 +183,11 @@ def test_a_fruit_seen_in_both_frames_is_one_track_sized_over_both(synth_seq, rgb
     doc2 = json.loads((alone / "fruits.json").read_text())
     assert "tracking" not in doc2 and "distinct fruits" not in stdout
     assert [r["diameter_mm"] for r in doc2["fruits"]] == [r["view_diameter_mm"] for r in recs]
+    # The overlays are drawn again: they show each frame's own sizes now (no "x2").
+    for n in _names(synth_seq):
+        assert (alone / "overlays" / f"{n}.png").read_bytes() != (
+            out / "overlays" / f"{n}.png"
+        ).read_bytes()
 
 
 def _fruits(out: Path) -> list[dict]:

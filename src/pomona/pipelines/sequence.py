@@ -4,7 +4,8 @@ Layout of the output folder ``OUT``::
 
     OUT/frames/NAME.json     the fruits of one frame (written atomically as each frame finishes),
                              its timings and its depth noise as measured (``depth_noise_mm``)
-    OUT/overlays/NAME.png    the frame with each fruit's outline, id and diameter
+    OUT/overlays/NAME.png    the frame with each fruit's outline, id and diameter (drawn when the
+                             run ends, from the final records)
     OUT/clouds/NAME.ply      the fruits' points (coloured by fruit) and their fitted spheres
     OUT/fruits.json          every fruit of every frame, the pomona version, the resolved options,
                              ``tracking``: how the frames were registered and how many distinct
@@ -94,8 +95,7 @@ def _write_overlay(out: Path, name: str, color: np.ndarray, records: list[dict])
     save_rgb_png(out / "overlays" / f"{name}.png", img)
 
 
-def _write_frame_outputs(out: Path, frame: RGBDFrame, result: FrameResult, records: list[dict]):
-    _write_overlay(out, frame.name, frame.color, records)
+def _write_cloud(out: Path, frame: RGBDFrame, result: FrameResult):
     if result.fruits:
         pts = np.concatenate([f.points for f in result.fruits])
         lab = np.concatenate([np.full(len(f.points), k) for k, f in enumerate(result.fruits)])
@@ -175,7 +175,7 @@ def _run_frame(
         )
     recs = fruit_records(result)
     noise_mm = None if result.depth_noise is None else 1000.0 * result.depth_noise
-    _write_frame_outputs(out, frame, result, recs)
+    _write_cloud(out, frame, result)
     write_json_atomic(
         out / "frames" / f"{name}.json",
         to_jsonable(
@@ -272,7 +272,8 @@ class TrackedRecords:
         its depth (:func:`pomona.track.refind_fruits`; ``method`` "track", ``views`` the
         track's, its score the track's mean times the share of the fruit seen)."""
         recs = self.records[k]
-        if not self.options.refind:
+        group = self.tracks.group[k]
+        if not self.options.refind or all(f.group != group for f in self.tracks.fused.values()):
             return recs
         claimed = np.zeros(depth_m.shape, dtype=bool)
         for r in recs:
@@ -460,29 +461,29 @@ def run_sequence(
         "instances_without_depth": no_depth,
         "depth_noise_mm": noise,
     }
-    n_tracks = None
+    tracked = None
     if track is not False:
         opts = track if isinstance(track, TrackOptions) else TrackOptions()
         tracked = track_records([(n, r) for _i, n, r in per_frame], opts)
         extra["tracking"] = tracked.info
-        n_tracks = tracked.info["distinct_fruits"]
-        groups = {t.group for t in tracked.tracks.fused.values()}
-        fused = []
-        for k, (i, name, old) in enumerate(per_frame):
-            new = tracked.records[k]
-            refind = opts.refind and int(tracked.tracks.group[k]) in groups
-            if refind or [_label(r) for r in old] != [_label(r) for r in new]:
-                item = frames[i]
-                try:
-                    frame = item.load() if isinstance(item, RGBDFrameRef) else item
-                except PomonaError as exc:  # it was read before; the overlay keeps its labels
-                    log.warning("frame %s: not read again for the tracks: %s", name, exc)
-                else:
-                    if refind:
-                        new = tracked.refind(k, frame.depth_m, frame.intrinsics, noise.get(name))
-                    _write_overlay(out, name, frame.color, new)
-            fused.append(new)
-        per_frame = [(i, n, r) for (i, n, _old), r in zip(per_frame, fused, strict=True)]
+    # Each frame read again: the fruits its tracks find again in its depth, and its overlay
+    # drawn with the final records (done here, once, so that it shows what fruits.json holds).
+    final = []
+    for k, (i, name, recs) in enumerate(per_frame):
+        if tracked is not None:
+            recs = tracked.records[k]
+        item = frames[i]
+        try:
+            frame = item.load() if isinstance(item, RGBDFrameRef) else item
+        except PomonaError as exc:  # it was read before: changed or removed since
+            log.warning("frame %s: not read again for its overlay: %s", name, exc)
+        else:
+            if tracked is not None:
+                recs = tracked.refind(k, frame.depth_m, frame.intrinsics, noise.get(name))
+            _write_overlay(out, name, frame.color, recs)
+        final.append((i, name, recs))
+    per_frame = final
+    n_tracks = None if tracked is None else tracked.info["distinct_fruits"]
     records = [r for _i, _n, recs in per_frame for r in recs]
     write_results(out, records, options=options, extra=extra)
     write_run_report(out, n_frames=len(done) + len(reused), title=title)
