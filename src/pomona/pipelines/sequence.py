@@ -466,10 +466,12 @@ def run_sequence(
         opts = track if isinstance(track, TrackOptions) else TrackOptions()
         tracked = track_records([(n, r) for _i, n, r in per_frame], opts)
         extra["tracking"] = tracked.info
+
     # Each frame read again: the fruits its tracks find again in its depth, and its overlay
     # drawn with the final records (done here, once, so that it shows what fruits.json holds).
-    final = []
-    for k, (i, name, recs) in enumerate(per_frame):
+    # With jobs > 1 in threads: the reading and the PNG encoding release the GIL.
+    def finish(k: int) -> tuple[int, str, list[dict]]:
+        i, name, recs = per_frame[k]
         if tracked is not None:
             recs = tracked.records[k]
         item = frames[i]
@@ -477,11 +479,19 @@ def run_sequence(
             frame = item.load() if isinstance(item, RGBDFrameRef) else item
         except PomonaError as exc:  # it was read before: changed or removed since
             log.warning("frame %s: not read again for its overlay: %s", name, exc)
-        else:
-            if tracked is not None:
-                recs = tracked.refind(k, frame.depth_m, frame.intrinsics, noise.get(name))
-            _write_overlay(out, name, frame.color, recs)
-        final.append((i, name, recs))
+            return i, name, recs
+        if tracked is not None:
+            recs = tracked.refind(k, frame.depth_m, frame.intrinsics, noise.get(name))
+        _write_overlay(out, name, frame.color, recs)
+        return i, name, recs
+
+    if jobs > 1 and len(per_frame) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(jobs) as pool:
+            final = list(pool.map(finish, range(len(per_frame))))
+    else:
+        final = [finish(k) for k in range(len(per_frame))]
     per_frame = final
     n_tracks = None if tracked is None else tracked.info["distinct_fruits"]
     records = [r for _i, _n, recs in per_frame for r in recs]
