@@ -200,7 +200,9 @@ def run_set(
                 scores=np.array([r["score"] for r in recs]),
                 centers=np.array([r["center_m"] for r in recs]).reshape(-1, 3),
                 diameters=np.array([r["diameter_mm"] / 1000 for r in recs]),
-                masks=np.concatenate([p.masks, np.array(extra, dtype=bool).reshape(-1, *p.masks.shape[1:])]),
+                masks=np.concatenate(
+                    [p.masks, np.array(extra, dtype=bool).reshape(-1, *p.masks.shape[1:])]
+                ),
             )
         )
     if z_out is not None:
