@@ -115,16 +115,15 @@ def test_unrelated_trees_mirror_images_and_sparse_frames_are_not_registered():
 
 def test_tracks_fuse_sizes_and_centres_over_the_views():
     rng = np.random.default_rng(3)
-    single, fused, c_single, c_fused, z = [], [], [], [], []
+    single, fused, c_single, c_fused, z, cz = [], [], [], [], [], []
     for _ in range(4):
         centres, diam = _tree(rng)
         views = [_view(rng, centres, diam, _pose(rng)) for _ in range(5)]
         tr = track_fruits([v[0] for v in views])
         # Each track is one true fruit (the spurious ones are tracks of their own).
         owner: dict[int, int] = {}
-        for (ff, idx, true_c), tk, dk, sk, ck, vk in zip(
-            views, tr.track, tr.diameter, tr.diameter_std, tr.center, tr.views, strict=True
-        ):
+        per_frame = (tr.track, tr.diameter, tr.diameter_std, tr.center, tr.center_std, tr.views)
+        for (ff, idx, true_c), tk, dk, sk, ck, csk, vk in zip(views, *per_frame, strict=True):
             for j, i in enumerate(idx):
                 if i < 0:
                     assert vk[j] == 1
@@ -136,6 +135,9 @@ def test_tracks_fuse_sizes_and_centres_over_the_views():
                 z.append((dk[j] - diam[i]) / sk[j])
                 c_single.append(np.linalg.norm(ff.centers[j] - true_c[j]))
                 c_fused.append(np.linalg.norm(ck[j] - true_c[j]))
+                cz.append((ck[j] - true_c[j]) / csk[j])
+                # Lateral: surer than one view; along the camera's axis: never surer.
+                assert csk[j][0] < ff.center_std[j][0] and csk[j][2] >= ff.center_std[j][2]
         assert tr.n_tracks == len(owner) + 2 * len(views)
         assert set(tr.group) == {0}
     rms = lambda v: float(np.sqrt(np.mean(np.square(v))))  # noqa: E731
@@ -144,6 +146,9 @@ def test_tracks_fuse_sizes_and_centres_over_the_views():
     assert np.mean(c_fused) < 0.75 * np.mean(c_single)
     # The stated uncertainty allows for views' errors correlated at 0.2 (these are not): z ~0.8.
     assert 0.6 < rms(z) < 1.1, rms(z)
+    # The centres' stated uncertainty: cautious along the cameras' axes, honest across them.
+    cz_rms = np.sqrt(np.mean(np.square(cz), axis=0))
+    assert (cz_rms > 0.4).all() and (cz_rms < 1.2).all(), cz_rms
 
 
 def test_a_view_far_off_is_left_out_and_frames_of_other_trees_stay_apart():

@@ -43,7 +43,9 @@ OUTLIER_SIGMAS = 3.0
 # The views' diameter errors are correlated this much (a fruit's shape, its cultivar's colour at
 # the mask's edge): n views' mean is uncertain by (1 + rho (n - 1)) / sum(1 / s^2) in variance.
 # 0-0.3 tried on the benchmark and the held-out set, colour and true masks: 0.2 puts 93-99 % of
-# the fused errors within twice their stated uncertainty (0: 88-94 %).
+# the fused errors within twice their stated uncertainty (0: 88-94 %). The centres' covariance
+# is widened alike (and along each camera's axis kept at least the frame's own: with neither,
+# 71-77 % of the range errors fell within twice their stated uncertainty, with both 92-97 %).
 VIEW_CORRELATION = 0.2
 # Candidate pairs (fruits of similar size) the registration weighs at most: the consistency
 # graph is quadratic in them (1,000: 8 MB, a few ms).
@@ -416,18 +418,28 @@ def _poses(n: int, regs: list[tuple[int, int, Registration]]) -> tuple[np.ndarra
 def _fuse_centre(frames, pose, mem, used) -> tuple[np.ndarray, np.ndarray]:
     """(centre, covariance) of one track in its group's reference frame: the information-
     weighted mean of the views ``used`` (each view's centre uncertain along its own camera's
-    axes)."""
+    axes), its covariance that of views correlated by ``VIEW_CORRELATION`` and widened by the
+    Birge ratio where they scatter more than they state."""
     info = np.zeros((3, 3))
     vec = np.zeros(3)
+    views = []
     for (k, i), u in zip(mem, used, strict=True):
         if not u:
             continue
         rot = pose[k][:3, :3]
         inv = np.linalg.inv(rot @ np.diag(frames[k].center_std[i] ** 2) @ rot.T)
+        x = _apply(pose[k], frames[k].centers[i])
         info += inv
-        vec += inv @ _apply(pose[k], frames[k].centers[i])
+        vec += inv @ x
+        views.append((x, inv))
     cov = np.linalg.inv(info)
-    return cov @ vec, cov
+    centre = cov @ vec
+    n = len(views)
+    cov = cov * (1.0 + VIEW_CORRELATION * (n - 1))
+    if n > 1:
+        chi2 = sum(float((x - centre) @ inv @ (x - centre)) for x, inv in views) / (3 * (n - 1))
+        cov = cov * max(1.0, chi2)
+    return centre, cov
 
 
 def _refine_poses(frames, pose, group, fused, centres) -> np.ndarray:
@@ -504,6 +516,9 @@ def track_fruits(frames: list[FrameFruits], options: TrackOptions | None = None)
             out_c[k][i] = _apply(inv_pose, c_ref)
             rot = inv_pose[:3, :3]
             out_cs[k][i] = np.sqrt(np.diag(rot @ cov_ref @ rot.T))
+            # Along the camera's axis no surer than the frame itself: the range errors of
+            # views from nearby directions share their cause (the mask's edges).
+            out_cs[k][i][2] = max(out_cs[k][i][2], frames[k].center_std[i][2])
     by_track = {}
     for (mem, used), (c_ref, cov_ref) in zip(fused, centres, strict=True):
         k0, i0 = mem[0]
