@@ -14,6 +14,11 @@ Three 2D stages feed the same 3D stages (two more with ``--maskrcnn``, below):
 * ``paper``: the true masks sized as the pomegranate paper does (a RANSAC sphere on each fruit's
   clustered points; no outline, no population prior): the sizing stage's baseline.
 
+Each set is a sequence (one tree from 1.0-1.5 m, up to 47 degrees apart): each segmenter's first
+rows are the fruits as ``pomona rgbd`` writes a sequence (tracked over its frames, their sizes and
+centres fused, missed ones found again from their tracks; :mod:`pomona.track`), its ``/frame``
+rows each frame measured alone (what a single frame gets). The paper's sizing is per frame.
+
 Split: of the touching or overlapping truth pairs, those found as two estimates; then how many
 were merged into one estimate and the separation rate, split / (split + merged) (the rest had a
 fruit missed).
