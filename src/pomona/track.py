@@ -30,7 +30,7 @@ Units: metres; camera frames (OpenCV).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -223,7 +223,7 @@ class Tracks:
     pose: np.ndarray
     group: np.ndarray
     registrations: tuple[tuple[int, int, Registration], ...]
-    fused: dict[int, FusedFruit] = field(default_factory=dict)
+    fused: dict[int, FusedFruit]
 
     @property
     def n_tracks(self) -> int:
@@ -361,7 +361,8 @@ class _Joiner:
         self.parent[rb] = ra
         self.frames[ra] |= self.frames[rb]
 
-    def labels(self) -> list[np.ndarray]:
+    def labels(self) -> tuple[list[np.ndarray], int]:
+        """Each frame's track ids (0, 1, ... in order of first appearance) and their count."""
         roots = np.array([self.find(x) for x in range(len(self.parent))], dtype=int)
         _, lab = np.unique(roots, return_inverse=True)
         # Number the tracks in the order they first appear.
@@ -369,7 +370,8 @@ class _Joiner:
         rank = np.empty(len(order), dtype=int)
         rank[np.argsort(order)] = np.arange(len(order))
         lab = rank[lab]
-        return [lab[self.offset[k] : self.offset[k + 1]] for k in range(len(self.offset) - 1)]
+        frames = [lab[self.offset[k] : self.offset[k + 1]] for k in range(len(self.offset) - 1)]
+        return frames, len(order)
 
 
 def _fuse_diameters(d: np.ndarray, s: np.ndarray) -> tuple[float, float, np.ndarray]:
@@ -483,8 +485,7 @@ def track_fruits(frames: list[FrameFruits], options: TrackOptions | None = None)
             continue
         for ia, ib in r.pairs:
             joiner.join(a, int(ia), b, int(ib))
-    track = joiner.labels()
-    n_tracks = int(max((t.max() + 1 for t in track if len(t)), default=0))
+    track, n_tracks = joiner.labels()
     members: list[list[tuple[int, int]]] = [[] for _ in range(n_tracks)]
     for k, t in enumerate(track):
         for i, tid in enumerate(t):

@@ -318,7 +318,9 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"{summary.n_tracks} distinct fruits: each seen in one or more frames, sized over them"
         )
-        sized = list({r["track"]: r for r in summary.records}.values())
+        from pomona.io.results import one_per_fruit
+
+        sized = one_per_fruit(summary.records)
     if sized and not args.quiet:
         from pomona.grading import grade
 

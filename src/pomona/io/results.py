@@ -165,6 +165,16 @@ def write_document(out_dir: str | Path, doc: dict[str, Any]) -> tuple[Path, Path
     return jpath, cpath
 
 
+def one_per_fruit(records: list[dict]) -> list[dict]:
+    """One record per distinct fruit: the first of each ``track`` (a track's records all hold
+    its fused size), records without a track each their own."""
+    first: dict = {}
+    for k, r in enumerate(records):
+        key = r.get("track")
+        first.setdefault(("untracked", k) if key is None else key, r)
+    return list(first.values())
+
+
 def read_results(path: str | Path) -> dict[str, Any]:
     """Read a results document back (a ``fruits.json`` file, or the folder holding one).
 

@@ -259,6 +259,7 @@ class TrackedRecords:
         tracks: the tracks themselves (:class:`pomona.track.Tracks`).
         options: the options they were made with.
         by_track: the records of each track (by its ``track`` number).
+        names: the frames' names, in the order given.
     """
 
     records: list[list[dict]]
@@ -266,6 +267,7 @@ class TrackedRecords:
     tracks: Tracks
     options: TrackOptions
     by_track: dict[int, list[dict]]
+    names: list[str]
 
     def refind(self, k: int, depth_m: np.ndarray, intrinsics, depth_noise_mm=None) -> list[dict]:
         """Frame ``k``'s records and, after them, those of the tracked fruits found again in
@@ -292,7 +294,7 @@ class TrackedRecords:
             box = [float(v) for v in (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)]
             out.append(
                 {
-                    "frame": self.info["frame_names"][k],
+                    "frame": self.names[k],
                     "id": len(out) + 1,
                     "label": others[0].get("label", "fruit"),
                     "center_m": [float(v) for v in f.center],
@@ -353,7 +355,6 @@ def track_records(
         out.append(new)
     names = [name for name, _ in frames]
     info = {
-        "frame_names": names,
         "options": to_jsonable(dataclasses.asdict(opts)),
         "distinct_fruits": next_id,
         "registrations": [
@@ -368,7 +369,7 @@ def track_records(
     for frame in out:
         for r in frame:
             by_track.setdefault(r["track"], []).append(r)
-    return TrackedRecords(out, info, tracks, opts, by_track)
+    return TrackedRecords(out, info, tracks, opts, by_track, names)
 
 
 def run_sequence(

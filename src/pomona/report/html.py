@@ -16,6 +16,7 @@ import numpy as np
 from pomona import __version__
 from pomona.grading import grade, size_class
 from pomona.io.atomic import write_text_atomic
+from pomona.io.results import one_per_fruit
 
 _CSS = """
 body{font-family:system-ui,sans-serif;margin:2em;max-width:1200px;color:#222}
@@ -91,14 +92,7 @@ def write_report(
         pr_curve: optional path (relative) of a precision-recall PNG.
     """
     tracked = n_frames > 1 and bool(fruits) and all(f.get("track") is not None for f in fruits)
-    if tracked:
-        # One size per distinct fruit: a track's records all hold its fused diameter.
-        first: dict = {}
-        for f in fruits:
-            first.setdefault(f["track"], f)
-        sized = list(first.values())
-    else:
-        sized = fruits
+    sized = one_per_fruit(fruits) if tracked else fruits
     d = np.array([f["diameter_mm"] for f in sized], dtype=float)
     bands = grade(d)
     cards = [
