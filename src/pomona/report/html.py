@@ -30,6 +30,17 @@ figcaption{font-size:.85em;color:#555}
 """
 
 
+def png_data_uri(fig) -> str:
+    """A matplotlib figure as a ``data:image/png;base64,...`` URI (for an inline ``<img>``);
+    closes the figure."""
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
 def _histogram_png(diameters_mm: np.ndarray) -> str:
     """A size histogram as a base64 PNG data URI."""
     import matplotlib
@@ -47,10 +58,7 @@ def _histogram_png(diameters_mm: np.ndarray) -> str:
     ax.set_xlabel("maximum cross-section diameter (mm)")
     ax.set_ylabel("fruits")
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+    return png_data_uri(fig)
 
 
 def html_table(rows: list[list], header: list[str]) -> str:

@@ -10,9 +10,7 @@ fruit), and the growth section every date.
 
 from __future__ import annotations
 
-import base64
 import html
-import io
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -23,7 +21,7 @@ from pomona.grading import EU_MIN_DIAMETER_MM, grade, size_classes
 from pomona.io.atomic import write_text_atomic
 from pomona.orchard.outputs import TreeRow, band_edges
 from pomona.orchard.outputs import all_diameters_mm as _diams
-from pomona.report.html import CSS, html_table
+from pomona.report.html import CSS, html_table, png_data_uri
 
 __all__ = ["latest_rows", "write_orchard_report"]
 
@@ -40,16 +38,6 @@ def latest_rows(rows: Sequence[TreeRow]) -> list[TreeRow]:
         if prev is None or (r.spec.date or "") > (prev.spec.date or ""):
             best[r.spec.tree] = r
     return list(best.values())
-
-
-def _png(fig) -> str:
-    import matplotlib.pyplot as plt
-
-    buf = io.BytesIO()
-    fig.tight_layout()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
 
 
 def _axes(figsize=(7.5, 3.2)):
@@ -76,7 +64,8 @@ def _size_figure(groups: dict[str, np.ndarray], edges: np.ndarray, shares: bool)
     ax.set_ylabel("share of fruits (%)" if shares else "fruits")
     if groups:
         ax.legend(fontsize=8, ncol=2)
-    return _png(fig)
+    fig.tight_layout()
+    return png_data_uri(fig)
 
 
 def _pct(d: np.ndarray) -> str:

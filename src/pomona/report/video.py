@@ -3,9 +3,7 @@ fitted sphere reprojected, the camera path, the size distribution with the EU cl
 
 from __future__ import annotations
 
-import base64
 import html
-import io
 from pathlib import Path
 
 import cv2
@@ -15,7 +13,7 @@ from pomona import __version__
 from pomona.grading import BAND_MM, EU_MIN_DIAMETER_MM, TOP_MM, grade
 from pomona.io.atomic import write_bytes_atomic, write_text_atomic
 from pomona.io.video_outputs import sphere_limb
-from pomona.report.html import CSS, html_table
+from pomona.report.html import CSS, html_table, png_data_uri
 from pomona.video.frames import read_rgb
 from pomona.video.result import VideoResult
 from pomona.video.undistort import undistorter
@@ -89,15 +87,6 @@ def write_overlays(folder: Path, result: VideoResult, most: int = 12) -> list[Pa
     return paths
 
 
-def _png_uri(fig) -> str:
-    import matplotlib.pyplot as plt
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
-
-
 def _histogram(d_mm: np.ndarray) -> str:
     """Size histogram in 5 mm bands with the EU class bounds drawn."""
     import matplotlib
@@ -116,7 +105,7 @@ def _histogram(d_mm: np.ndarray) -> str:
     ax.set_xlabel("maximum cross-section diameter (mm); dotted: EU 5 mm classes")
     ax.set_ylabel("fruits")
     fig.tight_layout()
-    return _png_uri(fig)
+    return png_data_uri(fig)
 
 
 def _camera_path(result: VideoResult) -> str:
@@ -139,7 +128,7 @@ def _camera_path(result: VideoResult) -> str:
     ax.set_ylabel(f"y ({unit})")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    return _png_uri(fig)
+    return png_data_uri(fig)
 
 
 def _cards(result: VideoResult, d_mm: np.ndarray) -> str:
