@@ -113,6 +113,19 @@ def test_manifest_reads_rows_relative_to_itself(orchard):
     )
 
 
+def test_tree_folder_is_a_bare_sequence(orchard):
+    tree = orchard / "trees" / "T001"
+    assert sorted(p.name for p in tree.iterdir()) == [
+        "color", "depth", "intrinsics.json", "truth.json"
+    ]  # fmt: skip
+    truth = json.loads((tree / "truth.json").read_text())
+    assert "realism" not in truth and len(truth["frames"]) == SPEC.frames
+    assert set(truth["frames"][0]) == {
+        "name", "world_from_cam", "touching_pairs", "overlapping_pairs", "fruits"
+    }  # fmt: skip
+    assert "sphere_equivalent_diameter_mm" not in truth["frames"][0]["fruits"][0]
+
+
 def test_bad_manifest_fails_before_anything_runs(tmp_path, orchard, capsys):
     m = _manifest(tmp_path, orchard, [f"T1,{orchard}/trees/T001", "T2,missing"])
     rc, text = _batch(capsys, m, tmp_path / "out")

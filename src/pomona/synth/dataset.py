@@ -90,6 +90,12 @@ class RGBDDatasetSpec:
         resolution: output (width, height) or ``None`` for the sensor's default.
         segmentation: COCO masks as "rle" or "polygon".
         realism: "ideal", "field" or a :class:`pomona.synth.realism.FieldRealism`.
+        apple_diameter_m: (min, max) of the apples' true diameters, metres.
+        labels: ``False`` writes a bare sequence (the orchard's trees,
+            :func:`pomona.synth.orchard.write_tree`): no ``instances/`` nor
+            ``annotations.json``, no ``realism`` in ``truth.json``, and each frame's entry only
+            its ``name``, ``world_from_cam`` and :func:`frame_truth_json` (its fruits without
+            ``sphere_equivalent_diameter_mm``).
     """
 
     frames: int = 3
@@ -104,6 +110,8 @@ class RGBDDatasetSpec:
     resolution: tuple[int, int] | None = None
     segmentation: str = "rle"
     realism: str | FieldRealism = "ideal"
+    apple_diameter_m: tuple[float, float] = (0.065, 0.090)
+    labels: bool = True
 
     def __post_init__(self) -> None:
         if not 1 <= self.frames <= 10000:
@@ -212,9 +220,48 @@ def _realism_json(spec: RGBDDatasetSpec, realism: FieldRealism | None, seq) -> d
     return {"level": level, "settings": realism.to_json(), "sequence": seq.to_json()}
 
 
+def _make_scene(spec: RGBDDatasetSpec, realism: FieldRealism | None, seed: int) -> Scene:
+    shapes = {}
+    if realism is not None:
+        shapes = {"shape_jitter": realism.shape_jitter, "max_tilt_rad": realism.max_tilt_rad}
+    return make_scene(
+        SceneConfig(
+            n_fruits=spec.n_fruits,
+            n_leaves=spec.n_leaves,
+            species=spec.species,
+            cultivars=tuple(spec.cultivars),
+            apple_diameter_m=spec.apple_diameter_m,
+            **shapes,
+        ),
+        seed=seed,
+    )
+
+
+def _frame_entry(
+    out: Path, spec: RGBDDatasetSpec, i: int, name: str, pose: np.ndarray, fj: dict, sphere_eq
+) -> dict:
+    """Frame ``i``'s (``name``'s) ``truth.json`` entry from its :func:`frame_truth_json` ``fj``."""
+    if not spec.labels:
+        return {"name": name, "world_from_cam": pose.tolist(), **fj}
+    for row in fj["fruits"]:
+        row["sphere_equivalent_diameter_mm"] = sphere_eq[row["id"]]
+    entry = {
+        "name": name,
+        "color": f"color/{name}.png",
+        "depth": f"depth/{name}.png",
+        "instances": f"instances/{name}.png",
+        "distance_m": float(spec.distances_m[i % len(spec.distances_m)]),
+        "world_from_cam": pose.tolist(),
+        "cam_from_world": np.linalg.inv(pose).tolist(),
+        **fj,
+    }
+    entry.update(image_digests(out, entry))
+    return entry
+
+
 def write_rgbd_dataset(out_dir: str | Path, spec: RGBDDatasetSpec) -> dict:
-    """Generate and write a synthetic RGB-D dataset (see the module docstring); returns
-    truth.json."""
+    """Generate and write a synthetic RGB-D dataset (see the module docstring; with
+    ``spec.labels`` off, the bare sequence :class:`RGBDDatasetSpec` says); returns truth.json."""
     import cv2
 
     out = Path(out_dir)
@@ -223,19 +270,7 @@ def write_rgbd_dataset(out_dir: str | Path, spec: RGBDDatasetSpec) -> dict:
     intr: CameraIntrinsics = sensor.output_intrinsics(spec.resolution)
     rng = as_rng(spec.seed)
     scene_seed, pose_seed, noise_seed = (int(v) for v in rng.integers(0, 2**31 - 1, 3))
-    shapes = {}
-    if realism is not None:
-        shapes = {"shape_jitter": realism.shape_jitter, "max_tilt_rad": realism.max_tilt_rad}
-    scene = make_scene(
-        SceneConfig(
-            n_fruits=spec.n_fruits,
-            n_leaves=spec.n_leaves,
-            species=spec.species,
-            cultivars=tuple(spec.cultivars),
-            **shapes,
-        ),
-        seed=scene_seed,
-    )
+    scene = _make_scene(spec, realism, scene_seed)
     poses = rgbd_camera_poses(scene, spec.frames, spec.distances_m, rng=pose_seed)
     noise_rng = as_rng(noise_seed)
     seq = draw_sequence_errors(realism, noise_rng) if realism is not None else None
@@ -253,36 +288,23 @@ def write_rgbd_dataset(out_dir: str | Path, spec: RGBDDatasetSpec) -> dict:
             )
         write_color_png(out / "color" / f"{name}.png", sf.color)
         write_depth_png(out / "depth" / f"{name}.png", sf.depth_m, DEFAULT_DEPTH_SCALE)
-        _, buf = cv2.imencode(".png", r.instance_ids.astype(np.uint16))
-        write_bytes_atomic(out / "instances" / f"{name}.png", buf.tobytes())
         truth = frame_truth(scene, r)
         fj = frame_truth_json(truth, r.instance_ids, sf.depth_m)
-        for row in fj["fruits"]:
-            row["sphere_equivalent_diameter_mm"] = sphere_eq[row["id"]]
-        cam_from_world = np.linalg.inv(pose)
-        frames.append(
-            {
-                "name": name,
-                "color": f"color/{name}.png",
-                "depth": f"depth/{name}.png",
-                "instances": f"instances/{name}.png",
-                "distance_m": float(spec.distances_m[i % len(spec.distances_m)]),
-                "world_from_cam": pose.tolist(),
-                "cam_from_world": cam_from_world.tolist(),
-                **fj,
-            }
-        )
-        frames[-1].update(image_digests(out, frames[-1]))
-        images.append(CocoImage(i + 1, f"color/{name}.png", intr.width, intr.height))
-        anns += _annotations(i + 1, truth, r.instance_ids)
+        frames.append(_frame_entry(out, spec, i, name, pose, fj, sphere_eq))
+        if spec.labels:
+            _, buf = cv2.imencode(".png", r.instance_ids.astype(np.uint16))
+            write_bytes_atomic(out / "instances" / f"{name}.png", buf.tobytes())
+            images.append(CocoImage(i + 1, f"color/{name}.png", intr.width, intr.height))
+            anns += _annotations(i + 1, truth, r.instance_ids)
     write_intrinsics(out, intr, DEFAULT_DEPTH_SCALE)
-    write_coco(
-        out / "annotations.json", coco_document(images, anns, segmentation=spec.segmentation)
-    )
+    if spec.labels:
+        coco = coco_document(images, anns, segmentation=spec.segmentation)
+        write_coco(out / "annotations.json", coco)
     doc = truth_document(
         "pomona-synth-rgbd", spec.seed, sensor.name, light.name, intr, scene, frames
     )
-    doc["realism"] = _realism_json(spec, realism, seq)
+    if spec.labels:
+        doc["realism"] = _realism_json(spec, realism, seq)
     write_json_atomic(out / "truth.json", doc)
     return doc
 

@@ -4,7 +4,8 @@ Layout written by :func:`write_orchard` (``DIR``)::
 
     manifest.csv            tree,path,row,block,date (paths relative to DIR)
     trees/TREE/             one RGB-D sequence folder per tree (``TREE@DATE`` with dates):
-                            color/, depth/, intrinsics.json, truth.json (as ``pomona synth rgbd``)
+                            color/, depth/, intrinsics.json, truth.json (as ``pomona synth rgbd``
+                            writes them, without its labels)
 
 Trees stand in rows of :attr:`OrchardSpec.trees_per_row`, two rows to a block (A, B, ...). With
 several dates every tree is recorded once per date, its fruits grown between them (their true
@@ -22,15 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pomona._rng import as_rng
 from pomona.errors import InputError
-from pomona.io.atomic import write_json_atomic, write_text_atomic
-from pomona.io.rgbd import DEFAULT_DEPTH_SCALE, write_color_png, write_depth_png, write_intrinsics
-from pomona.synth.dataset import frame_truth_json, truth_document
-from pomona.synth.render import get_lighting, render
-from pomona.synth.scene import SceneConfig, make_scene, rgbd_camera_poses
-from pomona.synth.sensors import get_sensor, simulate
-from pomona.synth.truth import frame_truth
+from pomona.io.atomic import write_text_atomic
+from pomona.synth.dataset import RGBDDatasetSpec, write_rgbd_dataset
+from pomona.synth.sensors import get_sensor
 
 __all__ = ["OrchardSpec", "write_orchard", "write_tree"]
 
@@ -88,37 +84,20 @@ class OrchardSpec:
 
 def write_tree(out_dir: str | Path, spec: OrchardSpec, seed: int, growth: float = 1.0) -> dict:
     """One tree's RGB-D sequence folder (``color/``, ``depth/``, ``intrinsics.json``,
-    ``truth.json``); the same ``seed`` gives the same tree and camera path at every growth.
-    Returns truth.json."""
-    out = Path(out_dir)
-    sensor = get_sensor(spec.sensor)
-    intr = sensor.output_intrinsics(spec.resolution)
-    scene_seed, pose_seed, noise_seed = (int(v) for v in as_rng(seed).integers(0, 2**31 - 1, 3))
+    ``truth.json``: :func:`pomona.synth.dataset.write_rgbd_dataset`'s bare sequence); the same
+    ``seed`` gives the same tree and camera path at every growth. Returns truth.json."""
     lo, hi = spec.apple_diameter_m
-    scene = make_scene(
-        SceneConfig(
-            n_fruits=spec.n_fruits,
-            n_leaves=spec.n_leaves,
-            apple_diameter_m=(lo * growth, hi * growth),
-        ),
-        seed=scene_seed,
+    tree = RGBDDatasetSpec(
+        frames=spec.frames,
+        sensor=spec.sensor,
+        seed=seed,
+        n_fruits=spec.n_fruits,
+        n_leaves=spec.n_leaves,
+        resolution=spec.resolution,
+        apple_diameter_m=(lo * growth, hi * growth),
+        labels=False,
     )
-    poses = rgbd_camera_poses(scene, spec.frames, rng=pose_seed)
-    noise_rng = as_rng(noise_seed)
-    light = get_lighting("cloudy")
-    frames = []
-    for i, pose in enumerate(poses):
-        name = f"frame_{i:05d}"
-        r = render(scene, intr, pose, light)
-        sf = simulate(r, sensor, noise_rng, exposure=light.exposure)
-        write_color_png(out / "color" / f"{name}.png", sf.color)
-        write_depth_png(out / "depth" / f"{name}.png", sf.depth_m, DEFAULT_DEPTH_SCALE)
-        fj = frame_truth_json(frame_truth(scene, r), r.instance_ids, sf.depth_m)
-        frames.append({"name": name, "world_from_cam": pose.tolist(), **fj})
-    write_intrinsics(out, intr, DEFAULT_DEPTH_SCALE)
-    doc = truth_document("pomona-synth-rgbd", seed, sensor.name, light.name, intr, scene, frames)
-    write_json_atomic(out / "truth.json", doc)
-    return doc
+    return write_rgbd_dataset(out_dir, tree)
 
 
 def write_orchard(out_dir: str | Path, spec: OrchardSpec, progress=None) -> Path:
