@@ -7,7 +7,13 @@ from pomona.camera import CameraIntrinsics
 from pomona.errors import InputError
 from pomona.segment2d import Instance
 from pomona.video.associate import FruitTrack, View
-from pomona.video.resplit import ResplitConfig, projected_disc, split_by_spheres
+from pomona.video.resplit import (
+    CircleSplitConfig,
+    ResplitConfig,
+    projected_disc,
+    split_by_circles,
+    split_by_spheres,
+)
 
 K = CameraIntrinsics(width=160, height=120, fx=200.0, fy=200.0, cx=79.5, cy=59.5)
 POSE = np.hstack([np.eye(3), np.zeros((3, 1))])  # camera at the origin, looking down +z
@@ -46,3 +52,37 @@ def test_a_merged_neighbour_is_cut_off_as_its_own_instance():
     assert n0 == 0 and np.array_equal(same[0].instances[0].mask, fruit)
     with pytest.raises(InputError, match="ResplitConfig"):
         ResplitConfig(rounds=0)
+
+
+def _views_of(*masks):
+    return [View("a", POSE, K, tuple(Instance.from_mask(m, 0.7) for m in masks))]
+
+
+def test_a_fruit_and_the_rims_of_hidden_neighbours_are_cut_apart_in_2d():
+    front, behind, below = _disc(60, 60, 12), _disc(79, 62, 11), _disc(55, 78, 10)
+    out, n = split_by_circles(_views_of(front | behind), rng=0)
+    assert n == 1 and len(out[0].instances) == 2
+    kept, piece = (i.mask for i in out[0].instances)
+    assert (kept & front).sum() >= 0.97 * front.sum() and not (kept & ~_disc(60, 60, 15)).any()
+    assert (piece & behind).sum() >= 0.9 * piece.sum() and piece.sum() > 0.6 * (
+        behind & ~front
+    ).sum()
+    assert out[0].instances[1].score == 0.7
+    # Three touching fruits: one instance per fruit, each mostly one fruit's pixels.
+    out3, _ = split_by_circles(_views_of(front | behind | below), rng=0)
+    parts = [i.mask for i in out3[0].instances]
+    assert len(parts) == 3
+    owners = sorted(int(np.argmax([(p & d).sum() for d in (front, behind, below)])) for p in parts)
+    assert owners == [0, 1, 2]
+
+
+def test_one_fruit_is_left_whole_by_the_2d_cut():
+    yy, xx = np.mgrid[:120, :160]
+    fruit = _disc(60, 60, 12)
+    leaf = fruit & ~((yy - 0.5 * xx > 20) & (yy - 0.5 * xx < 25))  # a leaf's stripe across it
+    oblong = ((xx - 60) / 13.2) ** 2 + ((yy - 60) / 12) ** 2 <= 1  # aspect 1.1
+    bitten = fruit & ~_disc(72, 60, 6)  # a leaf's round edge over its side
+    out, n = split_by_circles(_views_of(fruit, leaf, oblong, bitten), rng=0)
+    assert n == 0 and len(out[0].instances) == 4
+    with pytest.raises(InputError, match="CircleSplitConfig"):
+        CircleSplitConfig(min_coverage=0)
