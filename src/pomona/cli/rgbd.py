@@ -215,13 +215,8 @@ def frames_from_args(args: argparse.Namespace):
     """
     from pomona.camera import load_intrinsics_and_scale
     from pomona.errors import InputError
-    from pomona.io import azure, realsense
-    from pomona.io.rgbd import (
-        DEFAULT_DEPTH_SCALE,
-        check_depth_scale,
-        read_rgbd_frame,
-        read_rgbd_sequence,
-    )
+    from pomona.io.rgbd import DEFAULT_DEPTH_SCALE, check_depth_scale, read_rgbd_frame
+    from pomona.io.sources import open_rgbd_source, recording_extractor
 
     single = args.color or args.depth
     if args.seq and single:
@@ -246,25 +241,25 @@ def frames_from_args(args: argparse.Namespace):
             return register_folder(path, rig, out, progress=progress)
 
         return _extract(args, register), str(args.seq)
-    for reader in (realsense, azure):
-        if args.seq and reader.is_recording(args.seq):
-            if args.intrinsics or args.depth_scale is not None:
-                raise InputError(
-                    "a recording holds its own intrinsics and depth units: drop --intrinsics "
-                    "and --depth-scale"
-                )
-            return _extract(args, reader.extract_recording), str(args.seq)
+    extract = recording_extractor(args.seq) if args.seq else None
+    if extract is not None:
+        if args.intrinsics or args.depth_scale is not None:
+            raise InputError(
+                "a recording holds its own intrinsics and depth units: drop --intrinsics "
+                "and --depth-scale"
+            )
+        return _extract(args, extract), str(args.seq)
     if args.every != 1 or args.max_frames is not None:
         raise InputError("--every and --max-frames are for recordings (.bag/.db3/.mkv)")
     if args.depth_scale is not None:
         check_depth_scale(args.depth_scale, "--depth-scale")
-    intr, file_scale = (
-        load_intrinsics_and_scale(args.intrinsics) if args.intrinsics else (None, None)
-    )
-    scale = args.depth_scale if args.depth_scale is not None else file_scale
     if args.seq:
-        seq = read_rgbd_sequence(args.seq, intrinsics=intr, depth_scale=scale)
-        return list(seq), str(args.seq)
+        seq, _ = open_rgbd_source(
+            args.seq, args.out, intrinsics=args.intrinsics, depth_scale=args.depth_scale
+        )
+        return seq, str(args.seq)
+    intr, file_scale = load_intrinsics_and_scale(args.intrinsics)
+    scale = args.depth_scale if args.depth_scale is not None else file_scale
     frame = read_rgbd_frame(
         args.color, args.depth, intr, DEFAULT_DEPTH_SCALE if scale is None else scale
     )
@@ -276,7 +271,7 @@ def _extract(args: argparse.Namespace, extract_recording) -> list:
     ``extract_recording`` (:mod:`pomona.io.realsense`'s or :mod:`pomona.io.azure`'s)."""
     from pathlib import Path
 
-    from pomona.io.rgbd import read_rgbd_sequence
+    from pomona.io.sources import recording_frames
 
     bar = None
     if not args.quiet:
@@ -290,7 +285,8 @@ def _extract(args: argparse.Namespace, extract_recording) -> list:
             bar.update(done - bar.n)
 
     try:
-        rec = extract_recording(
+        frames, rec = recording_frames(
+            extract_recording,
             args.seq,
             Path(args.out) / "recording",
             every=args.every,
@@ -305,9 +301,7 @@ def _extract(args: argparse.Namespace, extract_recording) -> list:
         f"{rec.reused} already there)",
         file=sys.stderr,
     )
-    seq = read_rgbd_sequence(rec.root)
-    wanted = set(rec.names)
-    return [ref for ref in seq if ref.name in wanted]
+    return frames
 
 
 def _print_warnings(warnings) -> None:

@@ -228,18 +228,12 @@ def _fruit_row(row: dict) -> dict:
 def _rgbd_frames(spec: TreeSpec, out: Path, every: int) -> list:
     """The tree's frames: a sequence folder's, or a recording's extracted into
     ``out/recording/`` (resumable)."""
-    from pomona.camera import load_intrinsics_and_scale
-    from pomona.io import azure, realsense
-    from pomona.io.rgbd import read_rgbd_sequence
+    from pomona.io.sources import open_rgbd_source
 
-    for reader in (azure, realsense):
-        if reader.is_recording(spec.path):
-            rec = reader.extract_recording(spec.path, out / "recording", every=every)
-            wanted = set(rec.names)
-            return [r for r in read_rgbd_sequence(rec.root) if r.name in wanted]
-    intr, scale = load_intrinsics_and_scale(spec.intrinsics) if spec.intrinsics else (None, None)
-    scale = spec.depth_scale if spec.depth_scale is not None else scale
-    return list(read_rgbd_sequence(spec.path, intrinsics=intr, depth_scale=scale))
+    frames, _ = open_rgbd_source(
+        spec.path, out, intrinsics=spec.intrinsics, depth_scale=spec.depth_scale, every=every
+    )
+    return frames
 
 
 def _rgbd_tree(spec: TreeSpec, out: Path, settings: OrchardSettings, redo: bool):
