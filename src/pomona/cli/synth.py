@@ -164,6 +164,13 @@ def _add_video(sub, lightings: list[str]) -> None:
     v.add_argument("--leaves", type=int, default=d.n_leaves)
     v.add_argument("--markers", type=int, default=d.n_markers, help="ArUco DICT_4X4_50 markers")
     v.add_argument("--marker-size", type=float, default=d.marker_size_m, help="marker edge, m")
+    v.add_argument("--no-markers", action="store_true", help="no marker boards (--markers 0)")
+    v.add_argument(
+        "--ball-mm", type=float, default=None, help="a reference ball of this diameter, mm"
+    )
+    v.add_argument(
+        "--ball-color", default=d.ball_color, help="the ball's colour (magenta, purple, blue)"
+    )
     v.add_argument(
         "--plain-share", type=float, default=d.plain_share, help="share of untextured fruits"
     )
@@ -283,9 +290,11 @@ def run_video(args) -> int:
         exposure_s=args.exposure,
         n_fruits=args.fruits,
         n_leaves=args.leaves,
-        n_markers=args.markers,
+        n_markers=0 if args.no_markers else args.markers,
         marker_size_m=args.marker_size,
         plain_share=args.plain_share,
+        ball_diameter_m=None if args.ball_mm is None else args.ball_mm / 1000,
+        ball_color=args.ball_color,
         cultivars=tuple(args.cultivars),
         lighting=args.lighting,
         save_frames=not args.no_frames,
@@ -310,7 +319,8 @@ def run_video(args) -> int:
     print(
         f"wrote {len(doc['frames'])} frames ({spec.seconds:g} s at {spec.fps:g} fps, {n_blur} "
         f"motion-blurred) of {len(doc['fruits'])} fruits ({n_plain} untextured) and "
-        f"{len(doc['markers'])} markers to {args.out}/video.mp4, with truth.json"
+        f"{len(doc['markers'])} markers{' and a reference ball' if doc['ball'] else ''} to "
+        f"{args.out}/video.mp4, with truth.json"
     )
     return 0
 

@@ -32,6 +32,18 @@ def register(subparsers) -> None:
     )
     p.add_argument("--marker-dict", default="DICT_4X4_50", help="ArUco dictionary (DICT_4X4_50)")
     p.add_argument(
+        "--ball-mm",
+        type=float,
+        default=None,
+        help="diameter in mm of a reference ball in the canopy (a colour no fruit has, see "
+        "--ball-color): the metric scale from its outlines (with markers: both, weighted)",
+    )
+    p.add_argument(
+        "--ball-color",
+        default="magenta",
+        help="the reference ball's colour: magenta (default), purple or blue",
+    )
+    p.add_argument(
         "--intrinsics",
         default=None,
         help="camera intrinsics JSON (Open3D layout) for the frames' size; default: EXIF, else "
@@ -88,6 +100,7 @@ def config_from_args(args: argparse.Namespace):
     """The :class:`~pomona.pipelines.video.VideoConfig` the flags ask for."""
     from pomona.errors import InputError
     from pomona.pipelines.video import VideoConfig
+    from pomona.video.ball import BallConfig
     from pomona.video.dense import DenseConfig
     from pomona.video.scale import ScaleConfig
     from pomona.video.sfm import SfmConfig
@@ -95,6 +108,11 @@ def config_from_args(args: argparse.Namespace):
     if args.marker_size_mm is not None and not args.marker_size_mm > 0:
         raise InputError(f"--marker-size-mm must be positive, got {args.marker_size_mm}")
     side = None if args.marker_size_mm is None else args.marker_size_mm / 1000
+    if args.ball_mm is not None and not args.ball_mm > 0:
+        raise InputError(f"--ball-mm must be positive, got {args.ball_mm}")
+    ball = BallConfig(
+        diameter_m=None if args.ball_mm is None else args.ball_mm / 1000, color=args.ball_color
+    )
     return VideoConfig(
         every_nth=args.every,
         segmenter=args.segmenter,
@@ -103,6 +121,7 @@ def config_from_args(args: argparse.Namespace):
         min_score=args.min_score,
         sfm=dataclasses.replace(SfmConfig(), matcher=args.matcher),
         scale=ScaleConfig(marker_side_m=side, dictionary=args.marker_dict),
+        ball=ball,
         dense=DenseConfig() if args.dense else None,
         diameter_range_mm=tuple(args.diameter_range_mm),
         seed=args.seed,

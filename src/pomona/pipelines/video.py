@@ -39,6 +39,7 @@ from pomona.video.associate import (
     associate,
     outline_observations,
 )
+from pomona.video.ball import BallConfig, ball_scale, detect_ball, instances_without_ball
 from pomona.video.dense import (
     DenseConfig,
     DenseView,
@@ -54,6 +55,7 @@ from pomona.video.scale import (
     ScaleConfig,
     ScaleResult,
     apply_scale,
+    combine_scales,
     detect_markers,
     marker_scale,
 )
@@ -96,6 +98,7 @@ class VideoConfig:
         min_score: least instance score kept (None: the segmenter's own; the Mask R-CNN's 0.5).
         sfm: image orientation.
         scale: metric scale from ArUco markers (``marker_side_m``).
+        ball: metric scale from a reference ball (``diameter_m``), combined with the markers'.
         associate: joining each fruit's instances across keyframes.
         outline: each fruit's size from its outlines.
         dense: masked dense matching whose points join the outline fit; None: outlines only.
@@ -147,6 +150,7 @@ class VideoConfig:
     min_score: float | None = None
     sfm: SfmConfig = field(default_factory=SfmConfig)
     scale: ScaleConfig = field(default_factory=ScaleConfig)
+    ball: BallConfig = field(default_factory=BallConfig)
     associate: AssociateConfig = field(default_factory=AssociateConfig)
     outline: OutlineConfig = field(default_factory=OutlineConfig)
     dense: DenseConfig | None = None
@@ -353,18 +357,34 @@ def orient(
 
 
 def find_scale(
-    rec: Reconstruction, kf: Keyframes, cfg: ScaleConfig
+    rec: Reconstruction,
+    kf: Keyframes,
+    cfg: ScaleConfig,
+    ball: BallConfig | None = None,
+    markers: dict[str, tuple] | None = None,
 ) -> tuple[ScaleResult, dict[str, tuple]]:
     """The metric scale and world frame from the ArUco markers seen in the keyframes (none when
-    ``cfg.marker_side_m`` is None), and the detections per image file."""
+    ``cfg.marker_side_m`` is None; ``markers``: detections made already, per image file) and
+    the reference ball (none when ``ball.diameter_m`` is None), combined; and the marker
+    detections per image file."""
+    ball = ball or BallConfig()
     detections: dict[str, tuple] = {}
-    if cfg.marker_side_m is not None:
-        for f in kf.files:
-            if f in rec.cam_from_world:
-                detections[f] = detect_markers(
-                    read_rgb(kf.image_dir / f), cfg.dictionary, cfg.detection
-                )
-    return marker_scale(rec, detections, cfg), detections
+    balls: dict[str, tuple] = {}
+    for f in kf.files:
+        if f not in rec.cam_from_world:
+            continue
+        image = None
+        if cfg.marker_side_m is not None:
+            if markers is not None and f in markers:
+                detections[f] = markers[f]
+            else:
+                image = read_rgb(kf.image_dir / f)
+                detections[f] = detect_markers(image, cfg.dictionary, cfg.detection)
+        if ball.diameter_m is not None:
+            image = read_rgb(kf.image_dir / f) if image is None else image
+            balls[f] = detect_ball(image, ball)
+    by_ball, _ = ball_scale(rec, balls, ball)
+    return combine_scales(marker_scale(rec, detections, cfg), by_ball), detections
 
 
 # --- fruits ----------------------------------------------------------------------------------
@@ -613,8 +633,9 @@ def run_video(
     times["sfm"] = time.perf_counter() - t0
     reused += ["sfm"] if again else []
     t0 = time.perf_counter()
-    scale, _det = find_scale(rec, kf, config.scale)
+    scale, _det = find_scale(rec, kf, config.scale, config.ball)
     world = apply_scale(rec, scale)
+    instances = instances_without_ball(instances, rec, kf, scale)
     times["scale"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     metric = scale.world_from_model is not None

@@ -49,6 +49,8 @@ Layout written by :func:`write_video_dataset` (``DIR``)::
                                             "fruits": [{"id", "bbox_xyxy", "visible_pixels",
                                                         "visible_fraction", "occlusion"}]}],
                                 "markers": [{"id", "dictionary", "size_m", "corners_world"}],
+                                "ball": {"center_world", "diameter_m", "diameter_mm", "color"}
+                                        or null (no reference ball; not a fruit),
                                 "contact_pairs": [[i, j], ...],
                                 "fruits": [{"id", "kind", "shape", "cultivar", "center_world",
                                             "origin_world", "world_from_fruit", "diameter_m",
@@ -75,6 +77,7 @@ from pomona.camera import CameraIntrinsics
 from pomona.errors import InputError
 from pomona.io.atomic import atomic_path, write_bytes_atomic, write_json_atomic
 from pomona.io.rgbd import write_color_png
+from pomona.synth.ball import BALL_ALBEDO, ReferenceBall, draw_ball, place_ball
 from pomona.synth.render import Lighting, RenderOutput, get_lighting, render
 from pomona.synth.scene import Scene, SceneConfig, look_at, make_scene
 from pomona.synth.sensors import simulate_color
@@ -119,6 +122,9 @@ class VideoSpec:
         n_markers: ArUco ``DICT_4X4_50`` boards in front of the canopy (ids 0..n-1).
         marker_size_m: edge of each marker's black square, metres.
         plain_share: share of fruits with a plain (untextured) skin, in [0, 1].
+        ball_diameter_m: a reference ball of this diameter (metres) in front of the canopy
+            (:func:`pomona.synth.ball.place_ball`); None: no ball.
+        ball_color: its colour (:data:`pomona.synth.ball.BALL_ALBEDO`).
         cultivars: apple colour classes the fruits are drawn from (red, green, yellow, bicolor).
         lighting: lighting preset name (:data:`pomona.synth.render.LIGHTING_PRESETS`).
         save_frames: write ``frames/*.png`` too (the video and the instance maps always).
@@ -146,6 +152,8 @@ class VideoSpec:
     n_markers: int = 4
     marker_size_m: float = 0.1
     plain_share: float = 0.2
+    ball_diameter_m: float | None = None
+    ball_color: str = "magenta"
     cultivars: tuple[str, ...] = APPLE_CULTIVARS
     lighting: str = "cloudy"
     save_frames: bool = True
@@ -221,6 +229,10 @@ def _check_hand(s: VideoSpec) -> None:
 def _check_scene(s: VideoSpec) -> None:
     _in("plain_share", s.plain_share, 0, 1)
     _in("marker_size_m", s.marker_size_m, 0.02, 1.0, " m")
+    if s.ball_diameter_m is not None:
+        _in("ball_diameter_m", s.ball_diameter_m, 0.01, 1.0, " m")
+    if s.ball_color not in BALL_ALBEDO:
+        raise InputError(f"video spec: ball_color must be one of {list(BALL_ALBEDO)}")
     get_lighting(s.lighting)
     SceneConfig(
         n_fruits=s.n_fruits, n_leaves=s.n_leaves, n_markers=s.n_markers, cultivars=s.cultivars
@@ -442,11 +454,15 @@ def _render_frame(
     blur_exposure_s: float | None,
     light: Lighting,
     noise: np.random.Generator,
+    ball: ReferenceBall | None = None,
 ) -> tuple[RenderOutput, np.ndarray, np.ndarray | None]:
-    """The render at ``t``, the sensor's colour (motion-blurred over ``blur_exposure_s`` when
-    given) and the blur's displacement (du, dv) pixels (or ``None``)."""
+    """The render at ``t`` (with the reference ball drawn in, when given), the sensor's colour
+    (motion-blurred over ``blur_exposure_s`` when given) and the blur's displacement (du, dv)
+    pixels (or ``None``)."""
     pose = path.world_from_cam(t)
     r = render(scene, intr, pose, light)
+    if ball is not None:
+        r = draw_ball(r, ball, light)
     motion = None
     shown = r
     if blur_exposure_s is not None:
@@ -508,7 +524,7 @@ def _frame_record(i: int, name: str, t: float, spec: VideoSpec, pose, motion, tr
 
 
 def _render_all(
-    out: Path, spec: VideoSpec, scene: Scene, path: HandheldPath, blurred, noise, progress
+    out: Path, spec: VideoSpec, scene: Scene, path: HandheldPath, blurred, noise, progress, ball
 ) -> list[dict]:
     """Render, write and check the video, the frames and the instance maps; the frame records."""
     import cv2
@@ -525,7 +541,7 @@ def _render_all(
                 name = f"frame_{i:05d}"
                 t = i / spec.fps
                 exposure = spec.exposure_s if i in blurred else None
-                r, color, motion = _render_frame(scene, intr, path, t, exposure, light, noise)
+                r, color, motion = _render_frame(scene, intr, path, t, exposure, light, noise, ball)
                 writer.write(np.ascontiguousarray(color[:, :, ::-1]))
                 if spec.save_frames:
                     write_color_png(out / "frames" / f"{name}.png", color)
@@ -557,7 +573,10 @@ def write_video_dataset(
     scene = make_video_scene(spec, scene_seed, skin_seed)
     blurred = blurred_frames(spec.n_frames, spec.blur_share, blur_seed)
     path = handheld_path(scene, spec, blurred / spec.fps, path_seed)
-    frames = _render_all(out, spec, scene, path, blurred, as_rng(noise_seed), progress)
+    ball = None
+    if spec.ball_diameter_m is not None:
+        ball = place_ball(scene, spec.ball_diameter_m, spec.ball_color)
+    frames = _render_all(out, spec, scene, path, blurred, as_rng(noise_seed), progress, ball)
     intr = phone_intrinsics(*spec.resolution, spec.hfov_deg)
     write_json_atomic(out / "intrinsics.json", intr.to_open3d_dict())
     seen: dict[int, list[str]] = {f.id: [] for f in scene.fruits}
@@ -591,6 +610,7 @@ def write_video_dataset(
         "visible_min_pixels": VISIBLE_MIN_PIXELS,
         "frames": frames,
         "markers": marker_rows(scene),
+        "ball": None if ball is None else ball.to_json(),
         "contact_pairs": st["contact_pairs"],
         "fruits": st["fruits"],
     }

@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from pomona.errors import InputError
+from pomona.stats import robust_sigma, robust_sigma_about
 from pomona.video.sfm import Reconstruction
 
 log = logging.getLogger(__name__)
@@ -173,7 +174,7 @@ def _fit_line(pts: np.ndarray, outlier_sigma: float):
         _, _, vt = np.linalg.svd(pts[keep] - m)
         nrm = np.array([-vt[0, 1], vt[0, 0]])
         r = (pts - m) @ nrm
-        sigma = 1.4826 * np.median(np.abs(r[keep])) + 0.02
+        sigma = robust_sigma_about(r[keep], 0.0) + 0.02
         new = np.abs(r) <= outlier_sigma * sigma
         if np.array_equal(new, keep):
             break
@@ -214,8 +215,8 @@ class ScaleConfig:
             corner is too poorly triangulated to use.
         max_reproj_px: views whose reprojection error of a triangulated corner exceeds this are
             dropped and the corner triangulated again.
-        outlier_mad: markers whose scale lies farther than this many robust sigmas (1.4826 MAD)
-            from the median are outliers.
+        outlier_mad: markers whose scale lies farther than this many robust sigmas
+            (:func:`pomona.stats.robust_sigma`) from the median are outliers.
         detection: how corners are located (:func:`detect_markers`).
     """
 
@@ -244,7 +245,8 @@ class ScaleResult:
     """How the metric scale and the world frame were found.
 
     Attributes:
-        source: "markers", or "none" (no scale: results stay in model units).
+        source: "markers", "ball", "markers+ball" (the two combined by inverse variance), or
+            "none" (no scale: results stay in model units).
         metres_per_unit: metres per model unit; None without a scale.
         std: its standard uncertainty, metres per unit (spread over the markers / sqrt(n)).
         relative_std: ``std / metres_per_unit``.
@@ -258,6 +260,13 @@ class ScaleResult:
         corners_model: per marker id used, its (4, 3) triangulated corners in model units (NaN
             rows for corners not triangulated).
         warning: why there is no scale, or what makes it doubtful; None when all is well.
+        components: per source combined (``"markers"``, ``"ball"``) its own ``(metres per unit,
+            std)``; empty for a single source.
+        ball: the reference ball's record (``scale.json``'s ``ball``: its given diameter, model
+            diameter and std, the keyframes it was fitted in), None without one.
+        ball_sphere: (centre (3,), diameter) of the fitted ball in model units, None without.
+        intrinsics_source: where the camera's intrinsics came from ("file", "exif", "markers",
+            "self-calibrated"), None when not told.
     """
 
     source: str
@@ -272,6 +281,10 @@ class ScaleResult:
     world_from_model: np.ndarray | None = None
     corners_model: dict[int, np.ndarray] = field(default_factory=dict)
     warning: str | None = None
+    components: dict[str, tuple[float, float]] = field(default_factory=dict)
+    ball: dict | None = None
+    ball_sphere: tuple[np.ndarray, float] | None = None
+    intrinsics_source: str | None = None
 
     def to_json(self) -> dict:
         """The ``OUT/scale.json`` record."""
@@ -289,6 +302,13 @@ class ScaleResult:
             "frame_marker": self.frame_marker,
             "world_from_model": w.tolist() if w is not None else None,
             "warning": self.warning,
+            "method": self.source,
+            "components": {
+                k: {"metres_per_unit": _finite(v), "std": _finite(e)}
+                for k, (v, e) in sorted(self.components.items())
+            },
+            "ball": self.ball,
+            "intrinsics_source": self.intrinsics_source,
         }
 
 
@@ -333,7 +353,7 @@ def marker_scale(
     ids = np.array(sorted(per))
     vals = np.array([per[i] for i in ids])
     med = float(np.median(vals))
-    sigma = 1.4826 * float(np.median(np.abs(vals - med)))
+    sigma = float(robust_sigma(vals))
     inl = np.abs(vals - med) <= config.outlier_mad * max(sigma, 1e-4 * med)
     used, s = ids[inl], vals[inl]
     scale = float(np.mean(s))
@@ -470,6 +490,54 @@ def triangulate_point(Ps: np.ndarray, xn: np.ndarray, iterations: int = 5) -> np
         if np.linalg.norm(step) < 1e-12 * (1 + np.linalg.norm(X)):
             break
     return X
+
+
+# --- markers and ball together ----------------------------------------------------------------
+def combine_scales(markers: ScaleResult, ball: ScaleResult, agree_k: float = 3.0) -> ScaleResult:
+    """One scale from the markers' and the reference ball's: the one found alone, or both
+    weighted by inverse variance (``source="markers+ball"``, the world frame the markers'),
+    with a warning when they differ by more than ``agree_k`` times their combined standard
+    uncertainty. Neither: the markers' ``source="none"`` result, both reasons said."""
+    m_ok, b_ok = markers.metres_per_unit is not None, ball.metres_per_unit is not None
+    if not b_ok:
+        if ball.warning is None:  # no ball asked for
+            return markers
+        joined = "; ".join(w for w in (ball.warning, markers.warning) if w)
+        return replace(markers, ball=ball.ball, warning=joined)
+    if not m_ok:
+        return ball
+    (sm, em), (sb, eb) = (markers.metres_per_unit, markers.std), (ball.metres_per_unit, ball.std)
+    comps = {"markers": (sm, em), "ball": (sb, eb)}
+    if not (em is not None and math.isfinite(em) and em > 0):
+        note = "the markers' scale has no uncertainty (one length): the ball's alone is used"
+        return replace(ball, components=comps, warning=note)
+    wm, wb = 1.0 / em**2, 1.0 / eb**2
+    scale = (wm * sm + wb * sb) / (wm + wb)
+    std = 1.0 / math.sqrt(wm + wb)
+    warning = markers.warning
+    gap = abs(sm - sb) / math.hypot(em, eb)
+    if gap > agree_k:
+        warning = (
+            f"markers and ball disagree on the scale: {sm:.6g} +- {em:.2g} against {sb:.6g} +- "
+            f"{eb:.2g} m per unit ({100 * (sb / sm - 1):+.2f} %, {gap:.1f} std apart): a marker "
+            "side or the ball's diameter is wrong, or one of them moved"
+        )
+        log.warning("%s", warning)
+    T = np.array(markers.world_from_model, dtype=float)
+    T[:3, :3] *= scale / sm
+    T[:3, 3] *= scale / sm
+    return replace(
+        markers,
+        source="markers+ball",
+        metres_per_unit=scale,
+        std=std,
+        relative_std=std / scale,
+        world_from_model=T,
+        warning=warning,
+        components=comps,
+        ball=ball.ball,
+        ball_sphere=ball.ball_sphere,
+    )
 
 
 # --- applying the scale ------------------------------------------------------------------------

@@ -1,0 +1,184 @@
+"""pomona.video.ball: the reference ball's detection, its sphere in model units and the metric
+scale it gives, on rendered views (a ball drawn into a synthetic tree) with known poses."""
+
+import functools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pomona.errors import InputError
+from pomona.io.rgbd import write_color_png
+from pomona.segment2d import Instance
+from pomona.synth.ball import draw_ball, place_ball
+from pomona.synth.render import get_lighting, render
+from pomona.synth.scene import SceneConfig, make_scene
+from pomona.synth.sensors import simulate_color
+from pomona.synth.views import PHONE_SENSOR, arc_poses, phone_intrinsics
+from pomona.video.ball import (
+    BallConfig,
+    ball_scale,
+    detect_ball,
+    instances_without_ball,
+)
+from pomona.video.result import Keyframes
+from pomona.video.scale import ScaleConfig, ScaleResult, combine_scales
+from pomona.video.sfm import Reconstruction
+
+BALL_M = 0.067
+S0 = 2.7  # model units per metre of the fake SfM model
+
+
+@functools.cache
+def _scene(seed: int = 3, n_views: int = 8):
+    """Views of a tree with and without a reference ball: (images with, images without, poses,
+    intrinsics, ball, true ball masks)."""
+    scene = make_scene(SceneConfig(n_fruits=12, n_leaves=250), seed=seed)
+    intr = phone_intrinsics(640, 360)
+    light = get_lighting("cloudy")
+    ball = place_ball(scene, BALL_M)
+    poses = arc_poses(scene, n_views, rng=seed + 1000)
+    with_ball, without, masks = {}, {}, {}
+    for i, p in enumerate(poses):
+        r = render(scene, intr, p, light)
+        rb = draw_ball(r, ball, light)
+        name = f"v{i:02d}.png"
+        without[name] = simulate_color(r, PHONE_SENSOR, i, exposure=light.exposure)
+        with_ball[name] = simulate_color(rb, PHONE_SENSOR, i, exposure=light.exposure)
+        masks[name] = (rb.depth < r.depth - 1e-4) | ((r.depth == 0) & (rb.depth > 0))
+    return with_ball, without, dict(zip(with_ball, poses, strict=True)), intr, ball, masks
+
+
+def _rec(poses: dict, intr, s0: float = S0) -> Reconstruction:
+    """An SfM model without errors: the true poses in units of ``1 / s0`` metres, turned."""
+    R0 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    cams = {}
+    for n, wfc in poses.items():
+        cfw = np.linalg.inv(wfc)
+        R = cfw[:3, :3] @ R0.T
+        cams[n] = np.concatenate([R, s0 * cfw[:3, 3:]], axis=1)
+    names = tuple(poses)
+    return Reconstruction(
+        input_names=names,
+        names=names,
+        cam_from_world=cams,
+        intrinsics=intr,
+        camera_model="PINHOLE",
+        dist_coeffs=np.zeros(5),
+        points=np.zeros((0, 3)),
+        point_error=np.zeros(0),
+        colors=np.zeros((0, 3), np.uint8),
+        observations={n: np.zeros((0, 2)) for n in names},
+        point_index={n: np.zeros(0, np.int64) for n in names},
+    )
+
+
+@pytest.fixture(scope="module")
+def views():
+    return _scene()
+
+
+def test_ball_scale_from_exact_poses(views):
+    """Scale within 0.3 % (measured 0.11 %; the cracks of the colour mask instead of the
+    sub-pixel outline: 1.2 % off), the stated std holding it within 3 std."""
+    images, _, poses, intr, ball, _ = views
+    cfg = BallConfig(diameter_m=BALL_M)
+    dets = {n: detect_ball(im, cfg) for n, im in images.items()}
+    assert all(len(d) == 1 for d in dets.values())
+    res, fit = ball_scale(_rec(poses, intr), dets, cfg)
+    assert res.source == "ball" and res.warning is None
+    err = res.metres_per_unit * S0 - 1
+    assert abs(err) < 0.003, err
+    assert abs(err) < 3 * res.relative_std + 5e-4
+    assert len(fit.views) == len(images)
+    R0 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    centre = R0.T @ fit.center / S0
+    assert np.linalg.norm(centre - ball.center_world) < 1e-3  # measured 0.1 mm
+    js = res.to_json()
+    assert js["method"] == "ball" and js["ball"]["diameter_mm"] == pytest.approx(67.0)
+    assert len(js["ball"]["keyframes"]) == len(images)
+
+
+def test_ball_outline_is_subpixel(views):
+    """The outline points lie on the true ball mask's edge: the median radius from the true
+    disc's centre within 0.25 px of the true mask's equivalent radius."""
+    images, _, _, _, _, masks = views
+    for n in list(images)[::3]:
+        (d,) = detect_ball(images[n])
+        v, u = np.nonzero(masks[n])
+        c = np.array([u.mean(), v.mean()])
+        r_true = np.sqrt(masks[n].sum() / np.pi)
+        r = np.median(np.linalg.norm(d.edge_px - c, axis=1))
+        assert abs(r - r_true) < 0.25, (n, r, r_true)
+
+
+def test_no_ball_in_view_is_said(views, tmp_path):
+    """``--ball-mm`` with no ball in the keyframes: no scale, a warning that says so (through
+    the pipeline's scale step), never a guess; the tree alone gives no ball candidate."""
+    from pomona.pipelines.video import find_scale
+
+    _, images, poses, intr, _, _ = views
+    assert all(detect_ball(im) == () for im in images.values())
+    for n, im in images.items():
+        write_color_png(tmp_path / n, im)
+    files = tuple(images)
+    kf = Keyframes(
+        tuple(Path(f).stem for f in files),
+        tuple(range(len(files))),
+        tmp_path,
+        files,
+        len(files),
+        {},
+        tuple("" for _ in files),
+    )
+    res, _ = find_scale(_rec(poses, intr), kf, ScaleConfig(), BallConfig(diameter_m=BALL_M))
+    assert res.source == "none" and res.world_from_model is None
+    assert "reference ball" in res.warning and "not found" in res.warning
+    assert "model units" in res.warning
+
+
+def _marker_result(scale: float, std: float) -> ScaleResult:
+    T = np.eye(4)
+    T[:3, :3] *= scale
+    return ScaleResult("markers", scale, std, std / scale, (0, 1), world_from_model=T)
+
+
+def test_markers_and_ball_combined_and_disagreeing():
+    ball = ScaleResult("ball", 0.5, 0.001, 0.002, world_from_model=np.eye(4) * 0.5)
+    same = combine_scales(_marker_result(0.501, 0.002), ball)
+    assert same.source == "markers+ball" and same.warning is None
+    assert same.metres_per_unit == pytest.approx((0.5 / 1e-6 + 0.501 / 4e-6) / (1e6 + 2.5e5))
+    assert same.std < 0.001 and same.world_from_model[0, 0] == pytest.approx(same.metres_per_unit)
+    assert set(same.to_json()["components"]) == {"markers", "ball"}
+    apart = combine_scales(_marker_result(0.52, 0.002), ball)
+    assert "disagree" in apart.warning and "std apart" in apart.warning
+    alone = combine_scales(_marker_result(0.52, 0.002), ScaleResult("none"))
+    assert alone.source == "markers" and alone.metres_per_unit == 0.52
+
+
+def test_the_ball_is_no_fruit(views):
+    """A segmenter's instance on the ball is set aside; a fruit's is kept."""
+    images, _, poses, intr, _, masks = views
+    cfg = BallConfig(diameter_m=BALL_M)
+    rec = _rec(poses, intr)
+    res, _ = ball_scale(rec, {n: detect_ball(im, cfg) for n, im in images.items()}, cfg)
+    files = tuple(images)
+    names = tuple(Path(f).stem for f in files)
+    kf = Keyframes(names, tuple(range(len(files))), Path("."), files, len(files), {}, ())
+    fruit = np.zeros_like(masks[files[0]])
+    fruit[10:30, 10:30] = True
+    inst = {
+        n: (Instance.from_mask(masks[f], 0.9), Instance.from_mask(fruit, 0.9))
+        for n, f in zip(names, files, strict=True)
+    }
+    out = instances_without_ball(inst, rec, kf, res)
+    assert all(len(v) == 1 and v[0].mask[20, 20] for v in out.values())
+
+
+def test_ball_config_errors():
+    with pytest.raises(InputError, match="ball diameter"):
+        BallConfig(diameter_m=5.0)
+    with pytest.raises(InputError, match="unknown ball colour"):
+        BallConfig(color="orange")
+    with pytest.raises(InputError, match="uint8"):
+        detect_ball(np.zeros((10, 10, 3), np.float32))
