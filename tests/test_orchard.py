@@ -25,7 +25,13 @@ import pytest
 
 from pomona.cli.main import main
 from pomona.errors import InputError
-from pomona.orchard import OrchardSettings, cluster_client, read_manifest, run_orchard
+from pomona.orchard import (
+    OrchardSettings,
+    cluster_client,
+    read_manifest,
+    run_orchard,
+    run_tree,
+)
 from pomona.orchard.manifest import TreeSpec
 from pomona.records import one_per_fruit
 from pomona.synth.orchard import OrchardSpec, write_orchard
@@ -206,6 +212,20 @@ def test_changed_input_reruns_that_tree_alone(orchard, batch_out, scheduler, tmp
     rc, _ = _batch(capsys, o2 / "manifest.csv", out2, "--scheduler", scheduler)
     assert rc == 0
     assert _status(out2) == {"T001": "reused", "T002": "done", "T003": "reused"}
+
+
+def test_a_trees_inputs_are_hashed_once(orchard, tmp_path, monkeypatch):
+    """The tree key's digests stand for the frames' own: their fingerprints read no file."""
+    import pomona.pipelines.sequence as sequence
+
+    def no_second_read(path):
+        raise AssertionError(f"{path} hashed again")
+
+    monkeypatch.setattr(sequence, "file_digest", no_second_read)
+    spec = read_manifest(orchard / "manifest.csv")[0]
+    outcome = run_tree(spec, tmp_path, OrchardSettings())
+    assert outcome.status == "done" and outcome.error is None
+    assert outcome.frames == SPEC.frames
 
 
 def test_failing_tree_leaves_the_others_complete(orchard, scheduler, tmp_path, capsys):

@@ -97,6 +97,18 @@ def test_a_changed_frame_is_processed_again_alone(seqs, tmp_path):
     assert summary.reused == () and summary.done == (NAMES[0],)
 
 
+def test_digests_given_stand_for_the_files(seqs, tmp_path, monkeypatch):
+    import pomona.pipelines.sequence as sequence
+    from pomona.io.stage_cache import file_digest
+
+    a, _, out = seqs
+    run = _copy(out, tmp_path / "run")
+    digests = {p: file_digest(p) for d in ("color", "depth") for p in (a / d).iterdir()}
+    monkeypatch.setattr(sequence, "file_digest", None)  # the files are not hashed again
+    summary = run_sequence(read_rgbd_sequence(a), run, digests=digests)
+    assert summary.reused == tuple(NAMES) and summary.done == ()
+
+
 def test_frame_key_covers_images_intrinsics_scale_weights_and_options(seqs, tmp_path):
     a, _, out = seqs
     ref = read_rgbd_sequence(a).frames[0]

@@ -14,7 +14,7 @@ from pomona import __version__
 from pomona.io.stage_cache import file_digest
 from pomona.orchard.manifest import TreeSpec
 
-__all__ = ["input_files", "tree_key"]
+__all__ = ["input_digests", "input_files", "tree_key"]
 
 
 def input_files(spec: TreeSpec) -> list[Path]:
@@ -33,12 +33,20 @@ def input_files(spec: TreeSpec) -> list[Path]:
     return sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES)
 
 
-def tree_key(spec: TreeSpec, settings: dict) -> dict:
+def input_digests(spec: TreeSpec) -> dict[Path, str]:
+    """The :func:`~pomona.io.stage_cache.file_digest` of each of :func:`input_files`, by path
+    (reads every input once; the tree's run takes them for its frames' fingerprints)."""
+    return {f: file_digest(f) for f in input_files(spec)}
+
+
+def tree_key(spec: TreeSpec, settings: dict, digests: dict[Path, str] | None = None) -> dict:
     """Everything that decides a tree's results: its input files' digests (by name relative to
-    its path), its intrinsics file's digest (or preset), its own settings, the batch's
-    ``settings`` (JSON-able) and pomona's version. Reading it reads every input once."""
+    its path; ``digests``: its :func:`input_digests`, made here when not given), its intrinsics
+    file's digest (or preset), its own settings, the batch's ``settings`` (JSON-able) and
+    pomona's version."""
     root = spec.path if spec.path.is_dir() else spec.path.parent
-    files = {f.relative_to(root).as_posix(): file_digest(f) for f in input_files(spec)}
+    digests = input_digests(spec) if digests is None else digests
+    files = {f.relative_to(root).as_posix(): d for f, d in digests.items()}
     intr = spec.intrinsics
     if intr is not None and Path(intr).is_file():
         intr = {"file": Path(intr).name, "sha256": file_digest(intr)}

@@ -31,7 +31,7 @@ from pathlib import Path
 
 from pomona.errors import InputError, PomonaError
 from pomona.io.stage_cache import load_stage, store_stage
-from pomona.orchard.fingerprint import tree_key
+from pomona.orchard.fingerprint import input_digests, tree_key
 from pomona.orchard.manifest import TreeSpec
 from pomona.pipelines.rgbd import RGBDConfig
 from pomona.pipelines.video import VideoConfig
@@ -150,11 +150,12 @@ def run_tree(
     t0, io0 = time.perf_counter(), _io_chars()
     out = Path(out_root) / "trees" / spec.key
     try:
-        key = tree_key(spec, settings.for_road(spec.road))
+        digests = input_digests(spec)
+        key = tree_key(spec, settings.for_road(spec.road), digests)
         payload = None if redo else load_stage(out / MARKER, key)
         status = "reused"
         if payload is None:
-            status, payload = "done", _run(spec, out, settings, key, redo)
+            status, payload = "done", _run(spec, out, settings, key, redo, digests)
         error = None
     except PomonaError as exc:
         status, payload, error = "failed", {}, str(exc)
@@ -179,8 +180,11 @@ def run_tree(
     )
 
 
-def _run(spec: TreeSpec, out: Path, settings: OrchardSettings, key: dict, redo: bool) -> dict:
-    """Run the tree's road and write its marker last; returns the marker's payload."""
+def _run(
+    spec: TreeSpec, out: Path, settings: OrchardSettings, key: dict, redo: bool, digests: dict
+) -> dict:
+    """Run the tree's road and write its marker last; returns the marker's payload.
+    ``digests``: its input files' (:func:`~pomona.orchard.fingerprint.input_digests`)."""
     import cv2
 
     cv2.setNumThreads(1)
@@ -192,7 +196,7 @@ def _run(spec: TreeSpec, out: Path, settings: OrchardSettings, key: dict, redo: 
     if spec.road == "video":
         fruits, frames = _video_tree(spec, out, settings)
     else:
-        fruits, frames = _rgbd_tree(spec, out, settings, redo or not resume)
+        fruits, frames = _rgbd_tree(spec, out, settings, redo or not resume, digests)
     payload = {
         "tree": spec.tree,
         "date": spec.date,
@@ -236,8 +240,9 @@ def _rgbd_frames(spec: TreeSpec, out: Path, every: int) -> list:
     return frames
 
 
-def _rgbd_tree(spec: TreeSpec, out: Path, settings: OrchardSettings, redo: bool):
-    """``(distinct fruit rows, frames with results)`` of the RGB-D road on the tree."""
+def _rgbd_tree(spec: TreeSpec, out: Path, settings: OrchardSettings, redo: bool, digests: dict):
+    """``(distinct fruit rows, frames with results)`` of the RGB-D road on the tree (its frames'
+    fingerprints taking the tree's input ``digests``, not reading those files again)."""
     from pomona.io.records import records_to_json
     from pomona.pipelines.sequence import run_sequence
 
@@ -251,6 +256,7 @@ def _rgbd_tree(spec: TreeSpec, out: Path, settings: OrchardSettings, redo: bool)
         jobs=1,
         title=f"pomona: tree {spec.key}",
         track=settings.track,
+        digests=digests,
     )
     n_ok = len(summary.done) + len(summary.reused)
     if n_ok == 0:

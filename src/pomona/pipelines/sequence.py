@@ -49,7 +49,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import logging
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -114,10 +114,13 @@ def config_dict(config: RGBDConfig) -> dict:
 # --- process ----------------------------------------------------------------------------------
 
 
-def _digest(path: Path | None) -> str | None:
-    """SHA-256 of a file (None: no file, or unreadable: the frame fails on reading it)."""
+def _digest(path: Path | None, known: Mapping[Path, str] | None = None) -> str | None:
+    """SHA-256 of a file (None: no file, or unreadable: the frame fails on reading it); one in
+    ``known`` (by path) is not read again."""
     if path is None:
         return None
+    if known and path in known:
+        return known[path]
     try:
         return file_digest(path)
     except OSError:
@@ -144,13 +147,20 @@ def weights_digest(cfg: RGBDConfig) -> str | None:
     return "+".join(parts) if parts else None
 
 
-def frame_inputs(item: RGBDFrameRef | RGBDFrame, weights: str | None = None) -> dict:
+def frame_inputs(
+    item: RGBDFrameRef | RGBDFrame,
+    weights: str | None = None,
+    digests: Mapping[Path, str] | None = None,
+) -> dict:
     """The fingerprints of what one frame's result is made from: its colour and depth images'
     content (``color``, ``depth``: SHA-256 of the files; of a frame in memory, None, and
     ``color_pixels``, ``depth_pixels``: SHA-256 of its arrays), its intrinsics, its depth scale
-    (units per metre; None in memory) and the model ``weights``' digest."""
+    (units per metre; None in memory) and the model ``weights``' digest. ``digests``: files'
+    SHA-256 already made (:func:`pomona.io.stage_cache.file_digest`), by path, taken as they
+    are."""
     if isinstance(item, RGBDFrameRef):
-        files = {"color": _digest(item.color_path), "depth": _digest(item.depth_path)}
+        c, d = _digest(item.color_path, digests), _digest(item.depth_path, digests)
+        files = {"color": c, "depth": d}
         scale = item.depth_scale
     else:
         files = {
@@ -269,6 +279,7 @@ def _process_frames(
     progress: ProgressFn | None = None,
     total: int | None = None,
     inputs: dict[int, dict],
+    digests: Mapping[Path, str] | None = None,
 ) -> dict[int, _Outcome]:
     """The outcome of each frame (by index): its results file of an earlier run from the same
     inputs with the same options (unless ``redo``), else the frame processed (``jobs`` at once),
@@ -280,7 +291,7 @@ def _process_frames(
     weights = weights_digest(cfg)
     todo = []
     for i, item in enumerate(frames):
-        inputs[i] = frame_inputs(item, weights)
+        inputs[i] = frame_inputs(item, weights, digests)
         path = frame_results_path(out, item.name)
         prev = (
             None
@@ -478,6 +489,7 @@ def run_sequence(
     jobs: int = 1,
     title: str = "pomona: fruits found",
     track: bool | TrackOptions = True,
+    digests: Mapping[Path, str] | None = None,
 ) -> SequenceSummary:
     """Run the RGB-D road on every frame and write the output folder (module docstring).
 
@@ -496,6 +508,9 @@ def run_sequence(
             process, one after the other).
         track: join a fruit's records across frames and fuse them (True, or the options of
             :mod:`pomona.rgbd.track`); False: every frame's fruits as measured there alone.
+        digests: the frames' files' SHA-256 already made (by path, as
+            :func:`pomona.orchard.fingerprint.input_digests`): their fingerprints take these
+            rather than read the files again.
     """
     cfg = config or RGBDConfig()
     out, jobs = _output_folder(out_dir, jobs)
@@ -512,6 +527,7 @@ def run_sequence(
         progress=progress,
         total=n_frames or len(items),
         inputs=inputs,
+        digests=digests,
     )
     run = _Processed.of(outcomes)
     if not run.frames:
