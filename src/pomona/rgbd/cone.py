@@ -21,6 +21,7 @@ from pomona.camera import CameraIntrinsics
 from pomona.errors import FitError, InputError
 from pomona.geometry import rotation_to_z_unit
 from pomona.rgbd.conic import circle_rms, fit_circle, fit_fruit_ellipse, limb_points
+from pomona.rgbd.edge_search import search_edges
 from pomona.rgbd.edges import CONTOUR_BIAS_PX, free_edges_with_normals, snap_to_edges
 from pomona.stats import robust_sigma_about
 
@@ -72,6 +73,11 @@ class SilhouetteConfig:
         snap_inside_px, snap_outside_px, snap_min_contrast, snap_min_shift_px: the colour-edge
             snap of the free edge points (:func:`snap_to_edges`'s ``inside_px``,
             ``outside_px``, ``min_contrast``, ``min_shift_px``).
+        snap_search_px: where > 0, the snap searches the colour edge within this many pixels
+            of the outline on either side instead (a field segmenter's mask edge runs over the
+            limb as often as short of it; :func:`pomona.rgbd.edge_search.search_edges`, with
+            ``snap_min_contrast``); 0: the outward snap above.
+        snap_margin_px: that search's colour references lie this far beyond its window.
     """
 
     min_free_fraction: float = 0.25
@@ -89,6 +95,8 @@ class SilhouetteConfig:
     snap_outside_px: float = 3.0
     snap_min_contrast: float = 12.0
     snap_min_shift_px: float = 0.5
+    snap_search_px: float = 0.0
+    snap_margin_px: float = 1.0
 
     def __post_init__(self) -> None:
         # Tuples, so that the options compare, hash and go to JSON (an array may be given).
@@ -274,7 +282,17 @@ def _checked_prior(center_prior) -> tuple[np.ndarray, float] | None:
 
 
 def _snap(pts: np.ndarray, normals: np.ndarray, color: np.ndarray, cfg: SilhouetteConfig):
-    """:func:`snap_to_edges` with the config's snap options."""
+    """:func:`snap_to_edges` (or, with ``snap_search_px``, :func:`search_edges`) with the
+    config's snap options."""
+    if cfg.snap_search_px > 0:
+        return search_edges(
+            pts,
+            normals,
+            color,
+            search_px=cfg.snap_search_px,
+            margin_px=cfg.snap_margin_px,
+            min_contrast=cfg.snap_min_contrast,
+        )
     return snap_to_edges(
         pts,
         normals,

@@ -69,8 +69,10 @@ def outline_reading(
     f_px = 0.5 * (intrinsics.fx + intrinsics.fy)
     tan_se = math.hypot(sil.tan_radius_std * f_px, cfg.silhouette_floor)
     r_se = math.hypot(r * dist_se / dist, dist * tan_se / f_px)
-    # Maximum cross-section: the outline's width across the stem axis.
-    across = sil.tan_axes[0] / math.sqrt(1.0 + sil.tan_axes[0] ** 2)
+    # Maximum cross-section: the outline's width across the stem axis, or its largest width
+    # (an oblate fruit at any orientation shows its equator as its outline's major axis).
+    t_w = max(sil.tan_axes) if cfg.largest_width else sil.tan_axes[0]
+    across = t_w / math.sqrt(1.0 + t_w**2)
     rmin, rmax = cfg.prior.radius_bounds
     if not rmin <= r <= rmax:
         return None

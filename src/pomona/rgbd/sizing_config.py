@@ -85,6 +85,11 @@ class SizingConfig:
             px; benchmarks/DECISIONS.md); 0 for exact masks.
         disagreement: share of the gap between a fruit's final diameter and its 3D sphere's that
             joins its stated uncertainty (see :func:`pomona.rgbd.population.state_disagreement`).
+        largest_width: the outline-based diameter is the outline's largest width (its
+            ellipse's major axis) rather than its width across the expected stem direction: a
+            fruit that may hang at any angle (wind, a branch) and is oblate, as most apples are,
+            shows its largest (equatorial) diameter as the major axis of its outline at any
+            orientation.
         trim: which regions of the mask whose depth lies off the fruit's sphere leave it before
             the outline is fitted (:func:`pomona.rgbd.trim.trim_to_sphere`).
         silhouette: the outline fit's options (:class:`pomona.rgbd.silhouette.SilhouetteConfig`).
@@ -119,6 +124,7 @@ class SizingConfig:
     fusion_lateral_shape: float = 0.1
     mask_edge_px: float = 1.5
     disagreement: float = 0.5
+    largest_width: bool = False
     trim: MaskTrim = field(default_factory=MaskTrim)
     silhouette: SilhouetteConfig = field(default_factory=SilhouetteConfig)
 

@@ -1,0 +1,102 @@
+"""The field-robust outline: the two-sided colour-edge search, the largest width of an oblate fruit
+at any orientation, and masks with a leaf bit or a cut shaded side."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from pomona.rgbd.edge_search import search_edges
+from pomona.rgbd.edges import CONTOUR_BIAS_PX, free_edges_with_normals, snap_to_edges
+from pomona.rgbd.silhouette import fit_silhouette
+from spheres import CAM
+
+
+def _disc_image(center, radius, size=200, fruit=(190, 40, 35), leaves=(45, 115, 40)):
+    """(H, W, 3) uint8: an anti-aliased disc on foliage colour, blurred by 0.6 px as the
+    simulator's optics."""
+    ss = 8
+    yy, xx = np.mgrid[: size * ss, : size * ss] / ss
+    cover = ((xx - center[0]) ** 2 + (yy - center[1]) ** 2 < radius**2).astype(np.float32)
+    cover = cv2.resize(cover, (size, size), interpolation=cv2.INTER_AREA)[..., None]
+    img = np.float32(leaves) * (1 - cover) + np.float32(fruit) * cover
+    return cv2.GaussianBlur(img, (0, 0), 0.6).astype(np.uint8)
+
+
+def _radius_after(snap, mask, img, center):
+    cnt, _free, nrm = free_edges_with_normals(
+        mask, None, f_px=1000.0, occupied=None, probe_px=(2, 3, 4)
+    )
+    pts = cnt.astype(float)
+    q = pts + snap(pts, nrm, img)[:, None] * nrm
+    return float(np.mean(np.hypot(q[:, 0] - center[0], q[:, 1] - center[1])))
+
+
+@pytest.mark.parametrize("shift", [-3.0, -1.5, 0.0, 1.5, 3.0])
+def test_search_finds_the_colour_edge_of_a_mask_off_either_way(shift):
+    c, r = (100.3, 99.6), 40.3
+    img = _disc_image(c, r)
+    yy, xx = np.mgrid[:200, :200]
+    mask = (xx - c[0]) ** 2 + (yy - c[1]) ** 2 < (r + shift) ** 2
+    found = _radius_after(lambda p, n, i: search_edges(p, n, i, search_px=4.0), mask, img, c)
+    assert abs(found - r) < 0.15
+    # The outward-only snap cannot pull in a mask grown over the background.
+    outward = _radius_after(snap_to_edges, mask, img, c)
+    if shift >= 1.5:
+        assert outward - r > shift - 0.6
+
+
+def test_search_leaves_a_cut_across_the_fruit_alone():
+    # The mask's edge is a chord across the fruit itself: no colour step there.
+    c, r = (100.0, 100.0), 40.0
+    img = _disc_image(c, r)
+    yy, xx = np.mgrid[:200, :200]
+    mask = ((xx - c[0]) ** 2 + (yy - c[1]) ** 2 < r**2) & (xx < 120)
+    cnt, _free, nrm = free_edges_with_normals(
+        mask, None, f_px=1000.0, occupied=None, probe_px=(2, 3, 4)
+    )
+    # (Its ends, within the search of the limb, may go to the limb.)
+    on_chord = (np.abs(cnt[:, 0] - 119) < 0.5) & (np.abs(cnt[:, 1] - c[1]) < 25)
+    off = search_edges(cnt.astype(float), nrm, img, search_px=4.0)
+    assert on_chord.sum() > 30
+    assert np.all(off[on_chord] == CONTOUR_BIAS_PX)
+
+
+def _tilted_spheroid(a, c, tilt, dist, size=424):
+    """(ids, depth): an oblate spheroid (equatorial half-axis ``a``, polar ``c``) at ``dist`` on
+    the optical axis of :data:`CAM`, its stem axis tilted by ``tilt`` radians from image up
+    towards image right (the camera then sees the stem across the image)."""
+    rays = CAM.pixel_rays()
+    d = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    ax = np.array([math.sin(tilt), -math.cos(tilt), 0.0])  # stem axis
+    cen = np.array([0.0, 0.0, dist])
+    # Quadric: points p with |p_perp|^2 / a^2 + (p . ax)^2 / c^2 = 1, p = t d - cen.
+    q = np.eye(3) / a**2 + np.outer(ax, ax) * (1 / c**2 - 1 / a**2)
+    qa = np.einsum("...i,ij,...j->...", d, q, d)
+    qb = -2 * np.einsum("...i,ij,j->...", d, q, cen)
+    qc = cen @ q @ cen - 1
+    disc = qb**2 - 4 * qa * qc
+    hit = disc > 0
+    t = (-qb - np.sqrt(np.where(hit, disc, 0))) / (2 * qa)
+    depth = np.where(hit, t * d[..., 2], 2.5)
+    return hit.astype(int), depth
+
+
+@pytest.mark.parametrize("tilt", [0.0, 0.8, math.pi / 2])
+def test_an_oblate_fruit_is_sized_to_its_equator_at_any_tilt(tilt):
+    from pomona.rgbd.outline import outline_reading
+    from pomona.rgbd.sizing_config import SizingConfig
+
+    a, c, dist = 0.04, 0.031, 1.0  # 80 mm wide, aspect 0.78 (shape "B")
+    ids, depth = _tilted_spheroid(a, c, tilt, dist)
+    mask = ids == 1
+    cfg = SizingConfig(largest_width=True)
+    sil = fit_silhouette(mask, CAM, depth, config=cfg.silhouette)
+    got = outline_reading(sil, mask, depth, CAM, cfg)
+    # A pixel is 2.7 mm here; the equator within a third of one.
+    assert abs(got.diameter - 2 * a) < 0.0012
+    if tilt > 1.0:
+        # Across the expected stem direction (image up) the outline shows the polar axis.
+        old = outline_reading(sil, mask, depth, CAM, SizingConfig())
+        assert 2 * a - old.diameter > 0.008
