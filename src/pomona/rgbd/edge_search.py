@@ -24,6 +24,8 @@ from pomona.rgbd.edges import CONTOUR_BIAS_PX
 __all__ = ["search_edges"]
 
 _STEP = 0.25  # pixels between samples along a normal
+_HALF = 2  # samples in half a pixel
+_SIDE = 6  # samples in a pixel and a half
 
 
 def search_edges(
@@ -94,8 +96,7 @@ def _search(lab, points, normals, t, search_px, min_contrast):
     prof = np.empty((n_t, 3))
     f = np.empty(n_t)
     out = np.full(m, CONTOUR_BIAS_PX)
-    half = int(round(0.5 / _STEP))  # samples in half a pixel
-    side = int(round(1.5 / _STEP))  # samples in a pixel and a half
+    half, side = _HALF, _SIDE
     for i in range(m):
         _profile(lab, points[i, 0], points[i, 1], normals[i, 0], normals[i, 1], t, prof)
         ref_in, ref_out = prof[0].copy(), prof[-1].copy()
