@@ -10,13 +10,12 @@ metadata (``pomona.*``).
 from __future__ import annotations
 
 import json
-import warnings
 from pathlib import Path
 
 import numpy as np
 
 from pomona.errors import InputError, require
-from pomona.io.atomic import atomic_path
+from pomona.io.onnx_files import export_with_metadata
 
 __all__ = ["ONNX_FORMAT", "export_onnx", "is_pointnet_checkpoint"]
 
@@ -64,7 +63,7 @@ def export_onnx(
             other is an InputError (a PointNet is trained for its number of points).
     """
     torch = require("torch", "train", what="exporting a PointNet to ONNX")
-    onnx = require("onnx", "train", what="exporting a PointNet to ONNX")
+    require("onnx", "train", what="exporting a PointNet to ONNX")  # before the checkpoint loads
     from pomona.pointnet.train import load_checkpoint
 
     model, cfg, ckpt = load_checkpoint(weights)
@@ -81,29 +80,21 @@ def export_onnx(
         torch.rand((2, 4, s, s), generator=gen) - 0.5,
         torch.ones((2, 1)),
     )
-    out = Path(out)
-    with atomic_path(out) as tmp, warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            _wrapped(model),
-            args,
-            str(tmp),
-            opset_version=opset,
-            input_names=list(INPUTS),
-            output_names=list(OUTPUTS),
-            dynamic_axes={k: {0: "batch"} for k in (*INPUTS, *OUTPUTS)},
-            dynamo=False,
-        )
-        proto = onnx.load(str(tmp))
-        val = ckpt.get("val", {})
-        meta = {
-            "format": ONNX_FORMAT,
-            "config": json.dumps(cfg.to_dict()),
-            "center_rms_m": json.dumps(list(val.get("center_rms_m", [np.nan] * 3))),
-            "iteration": str(int(ckpt.get("iteration", 0))),
-        }
-        for key, value in meta.items():
-            entry = proto.metadata_props.add()
-            entry.key, entry.value = f"pomona.{key}", value
-        onnx.save(proto, str(tmp))
-    return out
+    val = ckpt.get("val", {})
+    meta = {
+        "format": ONNX_FORMAT,
+        "config": json.dumps(cfg.to_dict()),
+        "center_rms_m": json.dumps(list(val.get("center_rms_m", [np.nan] * 3))),
+        "iteration": str(int(ckpt.get("iteration", 0))),
+    }
+    return export_with_metadata(
+        _wrapped(model),
+        args,
+        out,
+        metadata=meta,
+        input_names=INPUTS,
+        output_names=OUTPUTS,
+        dynamic_axes={k: {0: "batch"} for k in (*INPUTS, *OUTPUTS)},
+        opset=opset,
+        what="exporting a PointNet to ONNX",
+    )

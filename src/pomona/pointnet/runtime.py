@@ -126,6 +126,7 @@ class PointNetModel:
 
 def _onnx_model(path: Path, threads: int | None) -> PointNetModel:
     ort = require("onnxruntime", "infer", what="a PointNet .onnx model")
+    from pomona.io.onnx_files import read_metadata
     from pomona.pointnet.export import ONNX_FORMAT
 
     opts = ort.SessionOptions()
@@ -136,19 +137,19 @@ def _onnx_model(path: Path, threads: int | None) -> PointNetModel:
         session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own kinds for corrupt files
         raise InputError(f"{path} is not a readable ONNX model (corrupt?): {exc}") from exc
-    meta = session.get_modelmeta().custom_metadata_map
-    kind = meta.get("pomona.format")
+    meta = read_metadata(session)
+    kind = meta.get("format")
     if kind != ONNX_FORMAT:
         what = "a Mask R-CNN export" if kind == "pomona-maskrcnn-onnx" else "no pomona PointNet"
         raise InputError(f"{path} is {what}, not a PointNet export (`pomona export M/pointnet.pt`)")
-    cfg = PointNetConfig.from_dict(json.loads(meta["pomona.config"]))
+    cfg = PointNetConfig.from_dict(json.loads(meta["config"]))
     declared = session.get_inputs()[0].shape
     if len(declared) != 3 or declared[1] != cfg.n_points:
         raise InputError(
             f"{path}: its network takes {declared[1:2]} points but its settings say "
             f"{cfg.n_points}: the file was altered; export the model again"
         )
-    rms = json.loads(meta.get("pomona.center_rms_m", "null"))
+    rms = json.loads(meta.get("center_rms_m", "null"))
     rms = None if rms is None or any(v is None or not math.isfinite(v) for v in rms) else rms
 
     # The export drops inputs the network does not use (a classic model's image and uv).

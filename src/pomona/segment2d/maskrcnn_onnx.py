@@ -15,13 +15,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import warnings
 from pathlib import Path
 
 import numpy as np
 
 from pomona.errors import InputError, require
-from pomona.io.atomic import atomic_path
+from pomona.io.onnx_files import export_with_metadata, read_metadata
 from pomona.segment2d.base import Instance, check_inputs
 from pomona.segment2d.maskrcnn import (
     MaskRCNNConfig,
@@ -58,39 +57,28 @@ def export_onnx(
     if not (32 <= height <= 8192 and 32 <= width <= 8192):
         raise InputError(f"export: image size {width}x{height} is outside 32-8192 pixels")
     torch = require("torch", "train", what="exporting to ONNX")
-    onnx = require("onnx", "train", what="exporting to ONNX")
+    require("onnx", "train", what="exporting to ONNX")  # before the checkpoint loads
     model, cfg, _ckpt = load_checkpoint(weights)
     native_scale(model, int(height), int(width))
     # A fixed, seeded image to trace with (what it shows does not matter).
     gen = torch.Generator().manual_seed(0)
     x = torch.rand((6 if cfg.use_depth else 3, int(height), int(width)), generator=gen)
-    out = Path(out)
-    with atomic_path(out) as tmp, warnings.catch_warnings():
-        # The tracer warns about every data-dependent shape in torchvision's detection code,
-        # which it exports correctly (the number of detections stays dynamic).
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            model,
-            ([x],),
-            str(tmp),
-            opset_version=opset,
-            input_names=["image"],
-            output_names=list(_OUTPUTS),
-            dynamic_axes={k: {0: "detections"} for k in _OUTPUTS},
-            dynamo=False,
-        )
-        proto = onnx.load(str(tmp))
-        meta = {
-            "format": ONNX_FORMAT,
-            "config": json.dumps(dataclasses.asdict(cfg)),
-            "height": str(int(height)),
-            "width": str(int(width)),
-        }
-        for key, value in meta.items():
-            entry = proto.metadata_props.add()
-            entry.key, entry.value = f"pomona.{key}", value
-        onnx.save(proto, str(tmp))
-    return out
+    meta = {
+        "format": ONNX_FORMAT,
+        "config": json.dumps(dataclasses.asdict(cfg)),
+        "height": str(int(height)),
+        "width": str(int(width)),
+    }
+    return export_with_metadata(
+        model,
+        ([x],),
+        out,
+        metadata=meta,
+        input_names=["image"],
+        output_names=_OUTPUTS,
+        dynamic_axes={k: {0: "detections"} for k in _OUTPUTS},
+        opset=opset,
+    )
 
 
 _SESSIONS: dict[tuple, tuple] = {}
@@ -110,11 +98,11 @@ def _cached_session(ort, path: Path, threads: int | None):
             session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own kinds for corrupt files
             raise InputError(f"{path} is not a readable ONNX model: {exc}") from exc
-        meta = session.get_modelmeta().custom_metadata_map
-        if meta.get("pomona.format") != ONNX_FORMAT:
+        meta = read_metadata(session)
+        if meta.get("format") != ONNX_FORMAT:
             raise InputError(f"{path} is not a pomona Mask R-CNN export (`pomona export`)")
-        config = MaskRCNNConfig.from_dict(json.loads(meta["pomona.config"]))
-        size = (int(meta["pomona.height"]), int(meta["pomona.width"]))
+        config = MaskRCNNConfig.from_dict(json.loads(meta["config"]))
+        size = (int(meta["height"]), int(meta["width"]))
         _SESSIONS.clear()  # one model at a time
         _SESSIONS[key] = (session, config, size)
     return _SESSIONS[key]
