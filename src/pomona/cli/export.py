@@ -46,12 +46,13 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix.lower() != ".onnx":
         raise InputError(f"--out must name a .onnx file (how pomona rgbd tells it), got {out}")
-    require("torch", "train", what="pomona export")
+    torch = require("torch", "train", what="pomona export")
     from pomona.pointnet.export import export_onnx as export_pointnet
-    from pomona.pointnet.export import is_pointnet_checkpoint
+    from pomona.pointnet.train import CHECKPOINT_FORMAT as POINTNET_FORMAT
 
-    if Path(args.weights).is_file() and is_pointnet_checkpoint(args.weights):
-        path = export_pointnet(args.weights, out, n_points=args.points)
+    ckpt = _read(torch, Path(args.weights))
+    if isinstance(ckpt, dict) and ckpt.get("format") == POINTNET_FORMAT:
+        path = export_pointnet(args.weights, out, n_points=args.points, checkpoint=ckpt)
         print(f"exported the PointNet {args.weights} to {path}")
         return 0
     if args.size is None:
@@ -60,6 +61,17 @@ def run(args: argparse.Namespace) -> int:
     if not m:
         raise InputError(f"--size must be WIDTHxHEIGHT in pixels (e.g. 512x424), got {args.size!r}")
     width, height = int(m.group(1)), int(m.group(2))
-    path = export_onnx(args.weights, out, height=height, width=width)
+    path = export_onnx(args.weights, out, height=height, width=width, checkpoint=ckpt)
     print(f"exported {args.weights} for {width}x{height} frames to {path}")
     return 0
+
+
+def _read(torch, path: Path):
+    """The checkpoint's contents, read once for both the choice of exporter and the export;
+    None for a missing or unreadable file (the exporter reads it again and says why)."""
+    if not path.is_file():
+        return None
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # a truncated or foreign file: torch raises many kinds
+        return None

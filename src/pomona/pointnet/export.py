@@ -17,24 +17,11 @@ import numpy as np
 from pomona.errors import InputError, require
 from pomona.io.onnx_files import export_with_metadata
 
-__all__ = ["ONNX_FORMAT", "export_onnx", "is_pointnet_checkpoint"]
+__all__ = ["ONNX_FORMAT", "export_onnx"]
 
 ONNX_FORMAT = "pomona-pointnet-onnx"
 INPUTS = ("points", "uv", "image", "range")
 OUTPUTS = ("prob", "center", "size")
-
-
-def is_pointnet_checkpoint(path: str | Path) -> bool:
-    """Whether ``path`` is a ``pomona train pointnet`` checkpoint (False for anything else,
-    unreadable files included)."""
-    torch = require("torch", "train", what="reading a .pt model")
-    try:
-        ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
-    except Exception:
-        return False
-    from pomona.pointnet.train import CHECKPOINT_FORMAT
-
-    return isinstance(ckpt, dict) and ckpt.get("format") == CHECKPOINT_FORMAT
 
 
 def _wrapped(model):
@@ -54,19 +41,25 @@ def _wrapped(model):
 
 
 def export_onnx(
-    weights: str | Path, out: str | Path, *, n_points: int | None = None, opset: int = 17
+    weights: str | Path,
+    out: str | Path,
+    *,
+    n_points: int | None = None,
+    opset: int = 17,
+    checkpoint: dict | None = None,
 ) -> Path:
     """Write a ``pointnet.pt`` as an ONNX file (atomically); returns ``out``.
 
     Args:
         n_points: the points per input the export is for: the model's own (the default); any
             other is an InputError (a PointNet is trained for its number of points).
+        checkpoint: ``weights``' contents already read (``torch.load``), not read again.
     """
     torch = require("torch", "train", what="exporting a PointNet to ONNX")
     require("onnx", "train", what="exporting a PointNet to ONNX")  # before the checkpoint loads
     from pomona.pointnet.train import load_checkpoint
 
-    model, cfg, ckpt = load_checkpoint(weights)
+    model, cfg, ckpt = load_checkpoint(weights, checkpoint)
     if n_points is not None and int(n_points) != cfg.n_points:
         raise InputError(
             f"{weights} was trained for {cfg.n_points} points per cluster, not {n_points}: "

@@ -168,19 +168,20 @@ def _save(path: Path, state: dict) -> None:
         torch.save(state, tmp)
 
 
-def load_checkpoint(path: str | Path):
+def load_checkpoint(path: str | Path, ckpt: dict | None = None):
     """``(model in eval mode, config, checkpoint dict)`` of a ``pointnet.pt``; InputError for a
-    missing, unreadable or foreign file (a Mask R-CNN's says so)."""
+    missing, unreadable or foreign file (a Mask R-CNN's says so). ``ckpt``: the file's contents
+    already read (``torch.load``), not read again."""
     torch = require("torch", "train", what="a PointNet .pt model")
     from pomona.pointnet.model import FrustumPointNet
 
     p = Path(path)
-    if not p.is_file():
+    if ckpt is None and not p.is_file():
         raise InputError(
             f"PointNet model {p} not found (train one with `pomona train pointnet DATA --out M`)"
         )
     try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+        ckpt = torch.load(p, map_location="cpu", weights_only=True) if ckpt is None else ckpt
     except Exception as exc:  # a truncated or foreign file: torch raises many kinds
         raise InputError(f"{p} is not a readable PointNet model (corrupt?): {exc}") from exc
     kind = ckpt.get("format") if isinstance(ckpt, dict) else None

@@ -290,16 +290,17 @@ def native_scale(model, height: int, width: int) -> None:
     model.transform.max_size = int(max(height, width))
 
 
-def load_checkpoint(path: str | Path):
+def load_checkpoint(path: str | Path, ckpt: dict | None = None):
     """``(model in eval mode, config, checkpoint dict)`` of a file written by
-    :func:`pomona.segment2d.train.train_maskrcnn`; InputError for a missing or foreign file."""
+    :func:`pomona.segment2d.train.train_maskrcnn`; InputError for a missing or foreign file.
+    ``ckpt``: the file's contents already read (``torch.load``), not read again."""
     import torch
 
     p = Path(path)
-    if not p.is_file():
+    if ckpt is None and not p.is_file():
         raise InputError(f"Mask R-CNN weights {p} not found (train a model with `pomona train`)")
     try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+        ckpt = torch.load(p, map_location="cpu", weights_only=True) if ckpt is None else ckpt
     except Exception as exc:  # a truncated or foreign file: torch raises many kinds
         raise InputError(f"{p} is not a readable pomona Mask R-CNN checkpoint: {exc}") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:

@@ -39,7 +39,13 @@ _OUTPUTS = ("boxes", "labels", "scores", "masks")
 
 
 def export_onnx(
-    weights: str | Path, out: str | Path, *, height: int, width: int, opset: int = 17
+    weights: str | Path,
+    out: str | Path,
+    *,
+    height: int,
+    width: int,
+    opset: int = 17,
+    checkpoint: dict | None = None,
 ) -> Path:
     """Write a checkpoint's model as an ONNX file for (height, width) images (atomically).
 
@@ -48,6 +54,7 @@ def export_onnx(
         out: the ``.onnx`` file to write.
         height, width: the image size (pixels) the export will take.
         opset: ONNX operator set.
+        checkpoint: ``weights``' contents already read (``torch.load``), not read again.
 
     Returns:
         ``out``.
@@ -58,7 +65,7 @@ def export_onnx(
         raise InputError(f"export: image size {width}x{height} is outside 32-8192 pixels")
     torch = require("torch", "train", what="exporting to ONNX")
     require("onnx", "train", what="exporting to ONNX")  # before the checkpoint loads
-    model, cfg, _ckpt = load_checkpoint(weights)
+    model, cfg, _ckpt = load_checkpoint(weights, checkpoint)
     native_scale(model, int(height), int(width))
     # A fixed, seeded image to trace with (what it shows does not matter).
     gen = torch.Generator().manual_seed(0)
