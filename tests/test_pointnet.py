@@ -234,14 +234,20 @@ def test_fused_centre_weighs_by_uncertainty():
 
 
 @pytest.mark.slow
-def test_rgbd_cli_with_the_exported_pointnet(trained, sequence, tmp_path, capsys):
+def test_rgbd_cli_with_the_exported_pointnet(trained, sequence, tmp_path, capsys, monkeypatch):
     pytest.importorskip("onnx")
     pytest.importorskip("onnxruntime")
+    import torch
+
     from pomona.cli.main import main
 
     path, _ = trained
     onnx_path = tmp_path / "pointnet.onnx"
+    loads, load = [], torch.load
+    monkeypatch.setattr(torch, "load", lambda *a, **k: loads.append(a[0]) or load(*a, **k))
     assert main(["export", str(path), "--out", str(onnx_path)]) == 0
+    assert loads == [path]  # the checkpoint read once
+    monkeypatch.undo()
     out = tmp_path / "run"
     rc = main(["rgbd", str(sequence), "--out", str(out), "--pointnet", str(onnx_path),
                "--no-track", "--quiet"])  # fmt: skip
