@@ -49,7 +49,12 @@ from pomona.video.dense import (
 from pomona.video.frames import FrameSource, camera_guess, open_frames, read_rgb
 from pomona.video.keyframes import KeyframeConfig, every_nth, select_keyframes
 from pomona.video.outline import OutlineConfig, fit_outline_sphere
-from pomona.video.resplit import ResplitConfig, split_by_spheres
+from pomona.video.resplit import (
+    CircleSplitConfig,
+    ResplitConfig,
+    split_by_circles,
+    split_by_spheres,
+)
 from pomona.video.result import Keyframes, VideoResult
 from pomona.video.scale import (
     ScaleConfig,
@@ -128,6 +133,10 @@ class VideoConfig:
             interpenetrate): the one seen in fewer keyframes (then the less certain) is dropped.
             On the benchmark's colour road 9 such pairs lay 0.04-0.49 apart, touching fruits
             0.77-0.88, and with true masks no pair closer than 0.9.
+        circle_split: for a segmenter's masks, before association, each instance whose
+            outline is one circle's rim and arcs of others beyond it cut into one instance
+            per circle (:func:`pomona.video.resplit.split_by_circles`: touching fruits merged
+            into one mask); None: instances as the segmenter gave them.
         resplit: for a segmenter's masks, each sized fruit's instances cut to its projected
             outline (the rest is another fruit merged into the mask) and the fruits found again
             (:func:`pomona.video.resplit.split_by_spheres`); None: one pass.
@@ -160,6 +169,7 @@ class VideoConfig:
     mask_bleed_px: float | None = None
     mask_misfit_px: float | None = None
     duplicate_frac: float = 0.6
+    circle_split: CircleSplitConfig | None = field(default_factory=CircleSplitConfig)
     resplit: ResplitConfig | None = field(default_factory=ResplitConfig)
     max_relative_std: float = 0.25
     seed: int = 0
@@ -485,6 +495,23 @@ def _with_mask_edge(fit, track: FruitTrack, views: list[View], edge_px: float):
     return float(np.hypot(fit.diameter_std, 2 * edge)), np.hypot(fit.center_std, edge)
 
 
+def _fit_sized(t, views, tracks, cloud, cfg: VideoConfig, outline, edge_px, size_range):
+    """The track's outline fit with its stated stds, or None when it fails, lies outside
+    ``size_range`` (metres) or is more uncertain than ``cfg.max_relative_std``."""
+    obs = outline_observations(t, views, tracks)
+    pts, sig = _track_points(t, cloud)
+    try:
+        fit = fit_outline_sphere(obs, outline, points=pts, point_sigma=sig)
+    except (InputError, FitError) as exc:
+        log.debug("fruit with %d views not sized: %s", len(t.members), exc)
+        return None
+    d_std, c_std = _with_mask_edge(fit, t, views, edge_px)
+    lo, hi = size_range
+    if not lo <= fit.diameter <= hi or d_std > cfg.max_relative_std * fit.diameter:
+        return None
+    return fit, d_std, c_std
+
+
 def measure_tracks(
     views: list[View],
     tracks: tuple[FruitTrack, ...],
@@ -505,20 +532,12 @@ def measure_tracks(
     multi = [t for t in multi if t.n_views >= cfg.min_views]
     outline, edge_px = outline_config(cfg), _edge_px(cfg)
     for k, t in enumerate(multi):
-        obs = outline_observations(t, views, tracks)
-        pts, sig = _track_points(t, cloud)
-        try:
-            fit = fit_outline_sphere(obs, outline, points=pts, point_sigma=sig)
-        except (InputError, FitError) as exc:
-            log.debug("fruit with %d views not sized: %s", len(t.members), exc)
+        found = _fit_sized(t, views, tracks, cloud, cfg, outline, edge_px, (lo, hi))
+        _tick(progress, "fruits", k + 1, len(multi))
+        if found is None:
             unsized += 1
             continue
-        finally:
-            _tick(progress, "fruits", k + 1, len(multi))
-        d_std, c_std = _with_mask_edge(fit, t, views, edge_px)
-        if not lo <= fit.diameter <= hi or d_std > cfg.max_relative_std * fit.diameter:
-            unsized += 1
-            continue
+        fit, d_std, c_std = found
         scores = [views[v].instances[i].score for v, i in t.members]
         records.append(
             make_record(
@@ -569,6 +588,9 @@ def find_fruits(world, views, files, cloud, cfg: VideoConfig, metric: bool, prog
     records, their tracks and how many tracks were not sized."""
     cutting = cfg.resplit is not None and cfg.masks_dir is None
     rounds = cfg.resplit.rounds if cutting else 0
+    if cfg.circle_split is not None and cfg.masks_dir is None:
+        views, n_split = split_by_circles(views, cfg.circle_split, cfg.seed)
+        log.info("%d instance(s) cut into one per fruit rim", n_split)
     for k in range(rounds + 1):
         obs = point_observations(world, files, views)
         tracks = associate(views, cfg.associate, world.points, obs)
