@@ -63,11 +63,11 @@ def test_search_leaves_a_cut_across_the_fruit_alone():
     assert np.all(off[on_chord] == CONTOUR_BIAS_PX)
 
 
-def _tilted_spheroid(a, c, tilt, dist, size=424):
+def _tilted_spheroid(a, c, tilt, dist, cam=CAM):
     """(ids, depth): an oblate spheroid (equatorial half-axis ``a``, polar ``c``) at ``dist`` on
-    the optical axis of :data:`CAM`, its stem axis tilted by ``tilt`` radians from image up
+    the optical axis of ``cam``, its stem axis tilted by ``tilt`` radians from image up
     towards image right (the camera then sees the stem across the image)."""
-    rays = CAM.pixel_rays()
+    rays = cam.pixel_rays()
     d = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
     ax = np.array([math.sin(tilt), -math.cos(tilt), 0.0])  # stem axis
     cen = np.array([0.0, 0.0, dist])
@@ -100,3 +100,27 @@ def test_an_oblate_fruit_is_sized_to_its_equator_at_any_tilt(tilt):
         # Across the expected stem direction (image up) the outline shows the polar axis.
         old = outline_reading(sil, mask, depth, CAM, SizingConfig())
         assert 2 * a - old.diameter > 0.008
+
+
+def test_a_leaf_bit_the_mask_took_in_is_left_out_of_the_rim():
+    from pomona.camera import CameraIntrinsics
+    from pomona.synth.realism import MaskDegradation, degrade_mask
+
+    cam = CameraIntrinsics(320, 320, 1000.0, 1000.0, 159.5, 159.5)
+    ids, depth = _tilted_spheroid(0.04, 0.031, 0.8, 1.0, cam=cam)  # 80 px wide, aspect 0.78
+    fruit = ids == 1
+    color = np.zeros((*ids.shape, 3), np.uint8)
+    color[:] = (40, 110, 40)
+    color[fruit] = (170, 30, 30)
+    color = cv2.GaussianBlur(color, (0, 0), 0.6)
+    true_px = 0.04 / math.sqrt(1 - 0.04**2) * cam.fx
+    leaf = MaskDegradation(edge_px=(0.0, 0.0), leaf_bit_prob=1.0, shaded_prob=0.0)
+    err, plain = [], []
+    for seed in range(8):
+        mask = degrade_mask(fruit, seed, leaf, color)
+        for rim, out in ((1.0, err), (0.0, plain)):
+            sil = fit_silhouette(mask, cam, depth, color=color, snap_search_px=4.0, rim_tol_px=rim)
+            out.append(max(sil.tan_axes) * cam.fx - true_px)
+    assert np.max(np.abs(err)) < 0.4  # pixels of half-width
+    # Without the rim's consensus the bulge widens the outline.
+    assert np.max(plain) > 1.5

@@ -23,6 +23,7 @@ from pomona.geometry import rotation_to_z_unit
 from pomona.rgbd.conic import circle_rms, fit_circle, fit_fruit_ellipse, limb_points
 from pomona.rgbd.edge_search import search_edges
 from pomona.rgbd.edges import CONTOUR_BIAS_PX, free_edges_with_normals, snap_to_edges
+from pomona.rgbd.rim import rim_points
 from pomona.stats import robust_sigma_about
 
 __all__ = [
@@ -78,6 +79,12 @@ class SilhouetteConfig:
             limb as often as short of it; :func:`pomona.rgbd.edge_search.search_edges`, with
             ``snap_min_contrast``); 0: the outward snap above.
         snap_margin_px: that search's colour references lie this far beyond its window.
+        rim_tol_px: where > 0 and at least ``rim_min_free_fraction`` of the outline is free,
+            the fits keep only the outline points within twice this many pixels of the ellipse
+            most of them lie within this of (:func:`pomona.rgbd.rim.rim_points`): a leaf bit
+            the mask took in bulges out of the rim, a missed shaded side cuts a chord inside
+            it; 0: no such consensus.
+        rim_min_free_fraction: the free share of the outline that consensus needs.
     """
 
     min_free_fraction: float = 0.25
@@ -97,6 +104,8 @@ class SilhouetteConfig:
     snap_min_shift_px: float = 0.5
     snap_search_px: float = 0.0
     snap_margin_px: float = 1.0
+    rim_tol_px: float = 0.0
+    rim_min_free_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         # Tuples, so that the options compare, hash and go to JSON (an array may be given).
@@ -203,6 +212,7 @@ def fit_silhouette(
     axis, rot, xy, use, c, r, r_std, c_std = _cone_iterations(
         rays, axis, f_px, cfg.min_free_px, cfg.inner_trim_px
     )
+    use, (c, r, r_std, c_std) = _rim(xy, use, (c, r, r_std, c_std), f_px, frac, cfg)
     # Remove the half-pixel inward bias of contour pixels (in tangent units: pixels / f).
     tan_r = r + bias
     tan_axes, axis, centred = _outline_axes(
@@ -227,6 +237,21 @@ def fit_silhouette(
         full_area_px=float(full_area),
         centred=centred,
     )
+
+
+def _rim(xy, use, circle, f_px: float, frac: float, cfg: SilhouetteConfig):
+    """``(use, circle)``: with ``cfg.rim_tol_px`` and at least ``cfg.rim_min_free_fraction`` of
+    the outline free, the centre-view points ``xy`` (M, 2) on the fruit's rim
+    (:func:`pomona.rgbd.rim.rim_points`: a leaf bit's bulge and a missed side's chord left out)
+    and the circle ``(centre (2,), r, r_std, c_std)`` refitted to them; else as given."""
+    if cfg.rim_tol_px <= 0 or frac < cfg.rim_min_free_fraction:
+        return use, circle
+    rim = rim_points(xy * f_px, circle[1] * f_px, tol=cfg.rim_tol_px)
+    if rim is None or np.count_nonzero(rim) < cfg.min_free_px or np.array_equal(rim, use):
+        return use, circle
+    sel = xy[rim]
+    cx, cy, r, r_std, c_std = fit_circle(sel[:, 0].copy(), sel[:, 1].copy())
+    return rim, (np.array([cx, cy]), r, r_std, c_std)
 
 
 def _free_points(mask, depth_m, occupied, color, f_px: float, center_prior, cfg: SilhouetteConfig):
