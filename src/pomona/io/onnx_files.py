@@ -1,6 +1,6 @@
 """pomona's ONNX files: a torch module traced into one with its settings in the file's metadata
-(``metadata_props``, each key ``pomona.KEY``), and that metadata read back from an onnxruntime
-session. The Mask R-CNN's and the PointNet's exports are written and read this way."""
+(``metadata_props``, each key ``pomona.KEY``), opened in an onnxruntime session and that
+metadata read back. The Mask R-CNN's and the PointNet's exports are written and read this way."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
-from pomona.errors import require
+from pomona.errors import InputError, require
 from pomona.io.atomic import atomic_path
 
-__all__ = ["METADATA_PREFIX", "export_with_metadata", "read_metadata"]
+__all__ = ["METADATA_PREFIX", "export_with_metadata", "open_session", "read_metadata"]
 
 METADATA_PREFIX = "pomona."
 
@@ -54,6 +54,25 @@ def export_with_metadata(
             entry.key, entry.value = METADATA_PREFIX + key, value
         onnx.save(proto, str(tmp))
     return out
+
+
+def open_session(path: str | Path, threads: int | None = None, *, what: str = "an .onnx model"):
+    """An onnxruntime ``InferenceSession`` of ``path`` on the CPU, logging errors only, with
+    ``threads`` intra-op threads (None: its default); ``what``: the model named when
+    onnxruntime is missing.
+
+    Raises:
+        InputError: a file onnxruntime cannot read.
+    """
+    ort = require("onnxruntime", "infer", what=what)
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3  # errors only: it warns on every run about dynamic shapes
+    if threads is not None:
+        opts.intra_op_num_threads = int(threads)
+    try:
+        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own kinds for corrupt files
+        raise InputError(f"{path} is not a readable ONNX model (corrupt?): {exc}") from exc
 
 
 def read_metadata(session) -> dict[str, str]:

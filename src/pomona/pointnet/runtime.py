@@ -125,18 +125,10 @@ class PointNetModel:
 
 
 def _onnx_model(path: Path, threads: int | None) -> PointNetModel:
-    ort = require("onnxruntime", "infer", what="a PointNet .onnx model")
-    from pomona.io.onnx_files import read_metadata
+    from pomona.io.onnx_files import open_session, read_metadata
     from pomona.pointnet.export import ONNX_FORMAT
 
-    opts = ort.SessionOptions()
-    opts.log_severity_level = 3
-    if threads is not None:
-        opts.intra_op_num_threads = int(threads)
-    try:
-        session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    except Exception as exc:  # onnxruntime raises its own kinds for corrupt files
-        raise InputError(f"{path} is not a readable ONNX model (corrupt?): {exc}") from exc
+    session = open_session(path, threads, what="a PointNet .onnx model")
     meta = read_metadata(session)
     kind = meta.get("format")
     if kind != ONNX_FORMAT:

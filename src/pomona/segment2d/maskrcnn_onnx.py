@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from pomona.errors import InputError, require
-from pomona.io.onnx_files import export_with_metadata, read_metadata
+from pomona.io.onnx_files import export_with_metadata, open_session, read_metadata
 from pomona.segment2d.base import Instance, check_inputs
 from pomona.segment2d.maskrcnn import (
     MaskRCNNConfig,
@@ -91,20 +91,13 @@ def export_onnx(
 _SESSIONS: dict[tuple, tuple] = {}
 
 
-def _cached_session(ort, path: Path, threads: int | None):
+def _cached_session(path: Path, threads: int | None):
     """(session, config, (height, width)) of an export, made once per process while the file
     and the thread count are unchanged (a sequence makes one segmenter per frame, and a session
     takes about half a second to make)."""
     key = (*file_key(path), threads)
     if key not in _SESSIONS:
-        opts = ort.SessionOptions()
-        opts.log_severity_level = 3  # errors only: it warns on every run about dynamic shapes
-        if threads is not None:
-            opts.intra_op_num_threads = int(threads)
-        try:
-            session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own kinds for corrupt files
-            raise InputError(f"{path} is not a readable ONNX model: {exc}") from exc
+        session = open_session(path, threads)
         meta = read_metadata(session)
         if meta.get("format") != ONNX_FORMAT:
             raise InputError(f"{path} is not a pomona Mask R-CNN export (`pomona export`)")
@@ -137,11 +130,11 @@ class OnnxMaskRCNNSegmenter:
         threads: int | None = None,
     ) -> None:
         check_thresholds(score_threshold, mask_threshold)
-        ort = require("onnxruntime", "infer", what="an .onnx model")
+        require("onnxruntime", "infer", what="an .onnx model")
         path = Path(weights)
         if not path.is_file():
             raise InputError(f"ONNX model {path} not found (make one with `pomona export`)")
-        self.session, self.config, self.size = _cached_session(ort, path, threads)
+        self.session, self.config, self.size = _cached_session(path, threads)
         self.path = path
         self.score_threshold = float(score_threshold)
         self.mask_threshold = float(mask_threshold)
