@@ -304,3 +304,27 @@ def test_marker_scale_on_the_sfm_model(views, tmp_path):
         want = (views["corners"][k] - c_m) @ R_m.T
         assert np.linalg.norm(got - want, axis=1).max() < 6e-3
     assert math.isfinite(res.std)
+
+
+# --- the focal length from the markers --------------------------------------------------------
+def test_focal_length_from_markers(views):
+    """Ten views of three markers over a 40-degree arc: the bundle's focal within 4 % of the
+    truth (measured -1.7 %, stated std 2.5 %; each detection on its own, step 1: +20 %)."""
+    from pomona.video.calibrate import calibrate_from_markers
+
+    cal = calibrate_from_markers(views["detections"], (640, 360))
+    f_true = views["intr"].fx
+    assert abs(cal.focal_px / f_true - 1) < 0.04, cal.to_json()
+    assert abs(cal.focal_px - f_true) < 3 * cal.focal_std_px
+    assert abs(cal.first_focal_px / f_true - 1) > 0.05  # the bundle is what gets it right
+    assert cal.n_keyframes == len(views["names"]) and cal.n_markers == 3 and cal.rms_px < 0.5
+    assert cal.intrinsics.cx == pytest.approx(319.5) and cal.intrinsics.fy == cal.focal_px
+
+
+def test_focal_from_too_few_markers_is_refused(views):
+    from pomona.errors import FitError
+    from pomona.video.calibrate import calibrate_from_markers
+
+    few = dict(list(views["detections"].items())[:2])
+    with pytest.raises(FitError, match="keyframe"):
+        calibrate_from_markers(few, (640, 360))

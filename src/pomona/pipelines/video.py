@@ -40,6 +40,7 @@ from pomona.video.associate import (
     outline_observations,
 )
 from pomona.video.ball import BallConfig, ball_scale, detect_ball, instances_without_ball
+from pomona.video.calibrate import MarkerCalibrationConfig, camera_from_markers
 from pomona.video.dense import (
     DenseConfig,
     DenseView,
@@ -68,6 +69,13 @@ from pomona.video.sfm import Reconstruction, SfmConfig, load_reconstruction, rec
 from pomona.video.undistort import undistorter
 
 log = logging.getLogger(__name__)
+
+_INTRINSICS_SOURCE = {
+    "file": "file",
+    "exif": "exif",
+    "markers": "markers",
+    "none": "self-calibrated",
+}
 
 #: ``progress(stage, done, total)``: called as each stage advances (``total`` None if unknown).
 Progress = Callable[[str, int, "int | None"], None]
@@ -104,6 +112,8 @@ class VideoConfig:
         sfm: image orientation.
         scale: metric scale from ArUco markers (``marker_side_m``).
         ball: metric scale from a reference ball (``diameter_m``), combined with the markers'.
+        calibration: the focal length from the ArUco markers when nothing gives the intrinsics
+            (no intrinsics file, no EXIF), the SfM's starting camera; None: SfM self-calibrates.
         associate: joining each fruit's instances across keyframes.
         outline: each fruit's size from its outlines.
         dense: masked dense matching whose points join the outline fit; None: outlines only.
@@ -160,6 +170,7 @@ class VideoConfig:
     sfm: SfmConfig = field(default_factory=SfmConfig)
     scale: ScaleConfig = field(default_factory=ScaleConfig)
     ball: BallConfig = field(default_factory=BallConfig)
+    calibration: MarkerCalibrationConfig | None = field(default_factory=MarkerCalibrationConfig)
     associate: AssociateConfig = field(default_factory=AssociateConfig)
     outline: OutlineConfig = field(default_factory=OutlineConfig)
     dense: DenseConfig | None = None
@@ -651,11 +662,18 @@ def run_video(
     times["masks"] = time.perf_counter() - t0
     reused += ["masks"] if again else []
     t0 = time.perf_counter()
+    guess, sfm, markers = camera_from_markers(
+        kf, guess, config.scale, config.calibration, config.sfm
+    )
+    config = replace(config, sfm=sfm)
     rec, again = orient(kf, guess.intrinsics, config, out, progress)
     times["sfm"] = time.perf_counter() - t0
     reused += ["sfm"] if again else []
     t0 = time.perf_counter()
-    scale, _det = find_scale(rec, kf, config.scale, config.ball)
+    scale, _det = find_scale(rec, kf, config.scale, config.ball, markers)
+    scale = replace(
+        scale, intrinsics_source=_INTRINSICS_SOURCE[guess.source], intrinsics_note=guess.note
+    )
     world = apply_scale(rec, scale)
     instances = instances_without_ball(instances, rec, kf, scale)
     times["scale"] = time.perf_counter() - t0

@@ -305,12 +305,13 @@ class CameraGuess:
         intrinsics: pinhole camera of the frames (full resolution), or None when nothing tells it
             (structure from motion then self-calibrates one shared camera).
         source: ``"file"`` (an intrinsics file), ``"exif"`` (the first image's EXIF focal length;
-            principal point at the image centre) or ``"none"``.
+            principal point at the image centre), ``"markers"`` (the focal length from ArUco
+            markers in the keyframes, :mod:`pomona.video.calibrate`) or ``"none"``.
         note: one line saying how the intrinsics were found, or why none were.
     """
 
     intrinsics: CameraIntrinsics | None
-    source: Literal["file", "exif", "none"]
+    source: Literal["file", "exif", "markers", "none"]
     note: str
 
 

@@ -267,6 +267,7 @@ class ScaleResult:
         ball_sphere: (centre (3,), diameter) of the fitted ball in model units, None without.
         intrinsics_source: where the camera's intrinsics came from ("file", "exif", "markers",
             "self-calibrated"), None when not told.
+        intrinsics_note: how (one line), None when not told.
     """
 
     source: str
@@ -285,6 +286,7 @@ class ScaleResult:
     ball: dict | None = None
     ball_sphere: tuple[np.ndarray, float] | None = None
     intrinsics_source: str | None = None
+    intrinsics_note: str | None = None
 
     def to_json(self) -> dict:
         """The ``OUT/scale.json`` record."""
@@ -309,6 +311,7 @@ class ScaleResult:
             },
             "ball": self.ball,
             "intrinsics_source": self.intrinsics_source,
+            "intrinsics_note": self.intrinsics_note,
         }
 
 
@@ -559,12 +562,14 @@ def apply_scale(rec: Reconstruction, scale: ScaleResult) -> Reconstruction:
 
 
 def cameras_json(rec: Reconstruction, scale: ScaleResult) -> dict:
-    """The ``OUT/cameras.json`` record: ``{"intrinsics": {...}, "units", "frames": [{"image",
-    "R": 3x3 rows, "t": [3]}]}`` for every registered image, ``x_cam = R @ x_world + t`` in
-    metres (model units when ``scale`` has none; ``units`` says which)."""
+    """The ``OUT/cameras.json`` record: ``{"intrinsics": {..., "source"}, "units", "frames":
+    [{"image", "R": 3x3 rows, "t": [3]}]}`` for every registered image, ``x_cam = R @ x_world +
+    t`` in metres (model units when ``scale`` has none; ``units`` says which); ``source`` where
+    the intrinsics came from (:attr:`ScaleResult.intrinsics_source`)."""
     world = apply_scale(rec, scale)
     intr = dict(rec.intrinsics.to_open3d_dict())
     intr["camera_model"] = rec.camera_model
+    intr["source"] = scale.intrinsics_source
     intr["dist_coeffs"] = [float(v) for v in rec.dist_coeffs]
     return {
         "intrinsics": intr,
