@@ -80,6 +80,9 @@ _INTRINSICS_SOURCE = {
 #: ``progress(stage, done, total)``: called as each stage advances (``total`` None if unknown).
 Progress = Callable[[str, int, "int | None"], None]
 
+#: :attr:`VideoConfig.mask_containment` for a segmenter's masks.
+SEGMENTER_CONTAINMENT = 0.8
+
 STAGES = ("keyframes", "masks", "sfm", "scale", "fruits", "write")
 
 
@@ -138,6 +141,13 @@ class VideoConfig:
             uncertainty grows as the misfit squared). None: 0.7 for a segmenter (its good fits'
             median on the validation videos, fits within 3 mm of the truth: 0.67 px, against
             0.39 px with true masks), ``outline.misfit_ref_px`` for given instance maps.
+        mask_containment: the least share of an instance's pixels within a fruit's projected
+            disc for it to join the fruit's track (:attr:`~pomona.video.associate.
+            AssociateConfig.containment`). None: 0.8 for a segmenter (its masks of one fruit
+            are cut short, bleed into a neighbour's or are cut apart unevenly across keyframes;
+            on the validation videos containment 0.85 / 0.8 / 0.7 / 0.65 gave recall 0.75 /
+            0.78 / 0.78 / 0.80, precision 0.96 / 0.96 / 0.90 / 0.98, sizes worse below 0.8),
+            ``associate.containment`` for given instance maps.
         duplicate_frac: two sized fruits whose centres lie closer than this share of the sum
             of their radii are one fruit that came out as two tracks (no two fruits
             interpenetrate): the one seen in fewer keyframes (then the less certain) is dropped.
@@ -179,6 +189,7 @@ class VideoConfig:
     mask_edge_px: float | None = None
     mask_bleed_px: float | None = None
     mask_misfit_px: float | None = None
+    mask_containment: float | None = None
     duplicate_frac: float = 0.6
     circle_split: CircleSplitConfig | None = field(default_factory=CircleSplitConfig)
     resplit: ResplitConfig | None = field(default_factory=ResplitConfig)
@@ -489,6 +500,14 @@ def outline_config(cfg: VideoConfig):
     return out if misfit is None else replace(out, misfit_ref_px=misfit)
 
 
+def associate_config(cfg: VideoConfig) -> AssociateConfig:
+    """The association's settings with the containment a segmenter's masks need."""
+    share = cfg.mask_containment
+    if share is None and cfg.masks_dir is None:
+        share = SEGMENTER_CONTAINMENT
+    return cfg.associate if share is None else replace(cfg.associate, containment=share)
+
+
 def _with_mask_edge(fit, track: FruitTrack, views: list[View], edge_px: float):
     """The fit's diameter and centre stds with a mask-edge error shared by its views: the size
     moves by ``2 * edge_px`` pixels at the fruit's median depth over its views, the centre by
@@ -604,7 +623,7 @@ def find_fruits(world, views, files, cloud, cfg: VideoConfig, metric: bool, prog
         log.info("%d instance(s) cut into one per fruit rim", n_split)
     for k in range(rounds + 1):
         obs = point_observations(world, files, views)
-        tracks = associate(views, cfg.associate, world.points, obs)
+        tracks = associate(views, associate_config(cfg), world.points, obs)
         records, kept, n_out = measure_tracks(views, tracks, cloud, cfg, metric, progress)
         records, kept, n_dup = drop_duplicates(records, kept, cfg.duplicate_frac)
         if k == rounds or not records:
