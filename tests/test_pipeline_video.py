@@ -171,3 +171,13 @@ def test_a_fruit_found_twice_is_counted_once():
     assert drop_duplicates(records, tracks, 0.0)[2] == 0
     with pytest.raises(InputError, match="duplicate_frac"):
         VideoConfig(duplicate_frac=1.5)
+
+
+def test_association_settings_follow_the_masks():
+    from pomona.pipelines.video import associate_config
+
+    given = VideoConfig().associate.containment
+    assert associate_config(VideoConfig()).containment == 0.8
+    assert associate_config(VideoConfig(masks_dir="maps")).containment == given
+    assert associate_config(VideoConfig(mask_containment=0.6)).containment == 0.6
+    assert associate_config(VideoConfig(masks_dir="maps", mask_containment=0.6)).containment == 0.6
