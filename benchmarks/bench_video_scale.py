@@ -11,8 +11,9 @@ rendered once into ``--work``.
 
 Rows (``scale``): the colour road (its segmenter finds the magenta ball as a fruit in every
 keyframe: is it counted?) with the true intrinsics; on its SfM model the scale from the markers
-only, the ball only, and both (inverse-variance); the error against the truth (the similarity
-of the model's camera centres onto the true ones) and the stated relative std.
+only, the ball only, and both (inverse-variance), and each alone on the same keyframes' lossless
+PNG frames (what the mp4 coding costs); the error against the truth (the similarity of the
+model's camera centres onto the true ones) and the stated relative std.
 
 Rows (``camera``): the whole road with the true masks, the intrinsics (a) given (the truth),
 (b) the markers' focal length as a fixed pinhole, (c) the markers' focal length refined by the
@@ -83,13 +84,16 @@ def scale_rows(video: Path, work: Path, ball_m: float) -> list[tuple]:
     kf, _ = choose_keyframes(open_frames(video / "video.mp4"), cfg, out)
     s_true = true_metres_per_unit(rec, truth)
     rows = []
-    for name, sc, bc in (
-        ("markers only", ScaleConfig(marker_side_m=0.1), BallConfig()),
-        ("ball only", ScaleConfig(), BallConfig(diameter_m=ball_m)),
-        ("markers + ball", ScaleConfig(marker_side_m=0.1), BallConfig(diameter_m=ball_m)),
+    lossless = replace(kf, image_dir=video / "frames")  # the same keyframes, not mp4-coded
+    for name, sc, bc, frames in (
+        ("markers only", ScaleConfig(marker_side_m=0.1), BallConfig(), kf),
+        ("ball only", ScaleConfig(), BallConfig(diameter_m=ball_m), kf),
+        ("markers + ball", ScaleConfig(marker_side_m=0.1), BallConfig(diameter_m=ball_m), kf),
+        ("markers, PNG", ScaleConfig(marker_side_m=0.1), BallConfig(), lossless),
+        ("ball, PNG", ScaleConfig(), BallConfig(diameter_m=ball_m), lossless),
     ):
         t0 = time.perf_counter()
-        res, _ = find_scale(rec, kf, sc, bc)
+        res, _ = find_scale(rec, frames, sc, bc)
         wall = time.perf_counter() - t0
         err = res.metres_per_unit / s_true - 1 if res.metres_per_unit else float("nan")
         rel = res.relative_std if res.relative_std else float("nan")
@@ -135,6 +139,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ball-mm", type=float, default=67.0)
     ap.add_argument("--work", default="/tmp/pomona-bench-video-scale")
     ap.add_argument("--rows", default="scale,camera")
+    ap.add_argument(
+        "--videos",
+        nargs="*",
+        default=[],
+        help="generated video folders to run as well (camera rows; scale rows need a ball)",
+    )
     args = ap.parse_args(argv)
     w, h = (int(v) for v in args.resolution.lower().split("x"))
     work = Path(args.work)
@@ -142,9 +152,10 @@ def main(argv: list[str] | None = None) -> int:
     ball_m = args.ball_mm / 1000
     print(f"video scale benchmark: {args.seconds:g} s at 30 fps, {w}x{h}, ball {args.ball_mm:g} mm")
     pooled: dict[str, list] = {}
-    for seed in args.seeds:
-        video = make_video(work, seed, args.seconds, (w, h), args.ball_mm)
-        if "scale" in rows:
+    videos = [(s, make_video(work, s, args.seconds, (w, h), args.ball_mm)) for s in args.seeds]
+    videos += [(Path(v).name, Path(v)) for v in args.videos]
+    for seed, video in videos:
+        if "scale" in rows and json.loads((video / "truth.json").read_text()).get("ball"):
             for name, err, rel, n_ball, warn, wall in scale_rows(video, work, ball_m):
                 pooled.setdefault(name, []).append(err)
                 print(

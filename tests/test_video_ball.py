@@ -4,11 +4,13 @@ scale it gives, on rendered views (a ball drawn into a synthetic tree) with know
 import functools
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
+from exact_sfm import exact_reconstruction
 from pomona.errors import InputError
-from pomona.io.rgbd import write_color_png
+from pomona.io.rgbd import read_color, write_color_png
 from pomona.segment2d import Instance
 from pomona.synth.ball import draw_ball, place_ball
 from pomona.synth.render import get_lighting, render
@@ -57,20 +59,7 @@ def _rec(poses: dict, intr, s0: float = S0) -> Reconstruction:
         cfw = np.linalg.inv(wfc)
         R = cfw[:3, :3] @ R0.T
         cams[n] = np.concatenate([R, s0 * cfw[:3, 3:]], axis=1)
-    names = tuple(poses)
-    return Reconstruction(
-        input_names=names,
-        names=names,
-        cam_from_world=cams,
-        intrinsics=intr,
-        camera_model="PINHOLE",
-        dist_coeffs=np.zeros(5),
-        points=np.zeros((0, 3)),
-        point_error=np.zeros(0),
-        colors=np.zeros((0, 3), np.uint8),
-        observations={n: np.zeros((0, 2)) for n in names},
-        point_index={n: np.zeros(0, np.int64) for n in names},
-    )
+    return exact_reconstruction(cams, intr)
 
 
 @pytest.fixture(scope="module")
@@ -182,3 +171,34 @@ def test_ball_config_errors():
         BallConfig(color="orange")
     with pytest.raises(InputError, match="uint8"):
         detect_ball(np.zeros((10, 10, 3), np.float32))
+
+
+def test_synth_video_places_the_ball(tmp_path):
+    """``synth video --ball-mm``: the ball in truth.json, drawn where it projects, no fruit id
+    under it, and no marker boards with ``n_markers=0``."""
+    from pomona.synth.video import VideoSpec, write_video_dataset
+
+    spec = VideoSpec(
+        seconds=0.2,
+        fps=10,
+        seed=4,
+        resolution=(320, 180),
+        n_fruits=6,
+        n_leaves=80,
+        n_markers=0,
+        arc_deg=2.0,
+        blur_share=0.0,
+        ball_diameter_m=0.08,
+    )
+    truth = write_video_dataset(tmp_path, spec)
+    assert truth["markers"] == [] and truth["ball"]["diameter_mm"] == pytest.approx(80.0)
+    intr = phone_intrinsics(320, 180)
+    c = np.array(truth["ball"]["center_world"])
+    for fr in truth["frames"]:
+        cam = np.linalg.inv(np.array(fr["world_from_cam"]))
+        uv = intr.project(c @ cam[:3, :3].T + cam[:3, 3])[0]
+        image = read_color(tmp_path / fr["image"])
+        (d,) = detect_ball(image)
+        assert np.linalg.norm(d.center_px - uv) < 1.0
+        ids = cv2.imread(str(tmp_path / fr["instances"]), cv2.IMREAD_UNCHANGED)
+        assert not ids[round(uv[1]), round(uv[0])]

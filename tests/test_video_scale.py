@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from exact_sfm import exact_reconstruction
 from pomona.camera import CameraIntrinsics
 from pomona.errors import InputError
 from pomona.io.rgbd import read_color
@@ -79,20 +80,7 @@ def _model_rec(views, s0: float, R0: np.ndarray, t0: np.ndarray) -> Reconstructi
         cfw = np.linalg.inv(wfc)
         R = cfw[:3, :3] @ R0.T
         poses[n] = np.concatenate([R, (s0 * cfw[:3, 3] - R @ t0)[:, None]], axis=1)
-    names = tuple(views["names"])
-    return Reconstruction(
-        input_names=names,
-        names=names,
-        cam_from_world=poses,
-        intrinsics=views["intr"],
-        camera_model="PINHOLE",
-        dist_coeffs=np.zeros(5),
-        points=np.zeros((0, 3)),
-        point_error=np.zeros(0),
-        colors=np.zeros((0, 3), np.uint8),
-        observations={n: np.zeros((0, 2)) for n in names},
-        point_index={n: np.zeros(0, np.int64) for n in names},
-    )
+    return exact_reconstruction({n: poses[n] for n in views["names"]}, views["intr"])
 
 
 def _marker_frame(corners: np.ndarray):
