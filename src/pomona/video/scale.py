@@ -15,9 +15,12 @@ is printed (``cv2.aruco`` corner order 0 top-left, 1 top-right, 2 bottom-right, 
 * ``z = x cross y``: into the board, away from the printed face (right-handed; a camera facing
   the marker squarely has the same axes, like OpenCV's camera frame).
 
-This is the frame of :class:`pomona.synth.scene.Marker` (``world_from_marker``). Without markers
-the results stay in model units and :class:`ScaleResult` says so (``source="none"``, a warning):
-never silently wrong millimetres.
+This is the frame of :class:`pomona.synth.scene.Marker` (``world_from_marker``). A reference ball
+(:mod:`pomona.video.ball`) gives a scale too (``source="ball"``: the world frame then the model's,
+scaled to metres); with markers the two are combined by inverse variance
+(:func:`combine_scales`, ``source="markers+ball"``, the markers' world frame), with a warning
+when they disagree beyond their uncertainties. With neither the results stay in model units and
+:class:`ScaleResult` says so (``source="none"``, a warning): never silently wrong millimetres.
 """
 
 from __future__ import annotations
