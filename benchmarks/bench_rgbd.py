@@ -455,11 +455,18 @@ def main() -> None:
     ap.add_argument(
         "--ablation", action="store_true", help="with --realism field: each artefact's effect"
     )
+    ap.add_argument(
+        "--sizing",
+        choices=["field", "default"],
+        default="field",
+        help="with --realism field: the road's sizing options for field masks "
+        "(pomona.rgbd.sizing_config.field_sizing, the default here) or its defaults",
+    )
     args = ap.parse_args()
     if args.realism == "field":
         from rgbd_field import main_field
 
-        main_field(args.seed_offset, args.ablation, args.quick)
+        main_field(args.seed_offset, args.ablation, args.quick, args.sizing)
         return
     t_start = time.perf_counter()
     config = road.RGBDConfig()

@@ -42,6 +42,7 @@ from pomona.eval.baselines import (
 )
 from pomona.pipelines import rgbd as road
 from pomona.pipelines.tracking import track_records
+from pomona.rgbd.sizing_config import field_sizing
 from pomona.segment2d import Instance
 from pomona.synth.realism import (
     ARTEFACTS,
@@ -320,16 +321,22 @@ def print_by_visible(name: str, rows) -> None:
         print(f"| {name:<6} | {label:<8} | {t['pomona'].n:4d} | {cells} | {zr:5.2f} |")
 
 
-def main_field(seed_offset: int, ablation: bool, quick: bool = False) -> None:
-    """Print the field benchmark's tables (``quick``: one frame of the first sequence)."""
+def main_field(
+    seed_offset: int, ablation: bool, quick: bool = False, sizing: str = "field"
+) -> None:
+    """Print the field benchmark's tables (``quick``: one frame of the first sequence; ``sizing``:
+    "field", the road's sizing options for field masks (:func:`field_sizing`), or "default")."""
     global SEQS
     if quick:
         SEQS = [(*SEQS[0][:5], 1)]
     t0 = time.perf_counter()
     config = road.RGBDConfig()
+    if sizing == "field":
+        config = replace(config, sizing=field_sizing(config.sizing))
     cache = Cache(seed_offset)
     print(f"field sizing benchmark, seeds {[s[4] + seed_offset for s in SEQS]} "
-          f"(offset {seed_offset}), {sum(s[5] for s in SEQS)} frames per level")  # fmt: skip
+          f"(offset {seed_offset}), {sum(s[5] for s in SEQS)} frames per level, "
+          f"sizing options: {sizing}")  # fmt: skip
     levels = {}
     for v in (IDEAL, FIELD_V):
         levels[v.name] = run_level(cache, v, config)

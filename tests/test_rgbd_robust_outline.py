@@ -124,3 +124,21 @@ def test_a_leaf_bit_the_mask_took_in_is_left_out_of_the_rim():
     assert np.max(np.abs(err)) < 0.4  # pixels of half-width
     # Without the rim's consensus the bulge widens the outline.
     assert np.max(plain) > 1.5
+
+
+def test_field_sizing_reads_a_tilted_flat_fruit_near_its_equator():
+    from pomona.rgbd.outline import outline_reading
+    from pomona.rgbd.sizing_config import SizingConfig, field_sizing
+
+    cfg = field_sizing()
+    assert cfg.largest_width and cfg.silhouette.snap_search_px > 0 and cfg.silhouette.rim_tol_px > 0
+    assert field_sizing(SizingConfig(core_fraction=0.5)).core_fraction == 0.5
+    a, c = 0.04, 0.031
+    ids, depth = _tilted_spheroid(a, c, math.pi / 2, 1.0)
+    mask = ids == 1
+    sil = fit_silhouette(mask, CAM, depth, config=cfg.silhouette)
+    got = outline_reading(sil, mask, depth, CAM, cfg).diameter
+    # The major axis less a tenth of its excess over the minor (the hedge for tall fruit).
+    expect = 2 * a - cfg.minor_weight * 2 * (a - c)
+    assert abs(got - expect) < 0.0012
+    assert abs(got - 2 * a) < 0.003

@@ -71,7 +71,10 @@ def outline_reading(
     r_se = math.hypot(r * dist_se / dist, dist * tan_se / f_px)
     # Maximum cross-section: the outline's width across the stem axis, or its largest width
     # (an oblate fruit at any orientation shows its equator as its outline's major axis).
-    t_w = max(sil.tan_axes) if cfg.largest_width else sil.tan_axes[0]
+    t_w = sil.tan_axes[0]
+    if cfg.largest_width:
+        big, small = max(sil.tan_axes), min(sil.tan_axes)
+        t_w = big - cfg.minor_weight * (big - small)
     across = t_w / math.sqrt(1.0 + t_w**2)
     rmin, rmax = cfg.prior.radius_bounds
     if not rmin <= r <= rmax:

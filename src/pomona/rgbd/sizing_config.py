@@ -6,7 +6,7 @@ Every number that decides a size is a field of :class:`SizingConfig`, so the opt
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 from pomona.fit import RansacParams
@@ -14,7 +14,7 @@ from pomona.rgbd.cone import SilhouetteConfig
 from pomona.rgbd.sphere import SizePrior, SphereModel
 from pomona.rgbd.trim import MaskTrim
 
-__all__ = ["SizingConfig"]
+__all__ = ["FIELD_SILHOUETTE", "FIELD_SIZING", "SizingConfig", "field_sizing"]
 
 
 @dataclass(frozen=True)
@@ -90,6 +90,9 @@ class SizingConfig:
             fruit that may hang at any angle (wind, a branch) and is oblate, as most apples are,
             shows its largest (equatorial) diameter as the major axis of its outline at any
             orientation.
+        minor_weight: with ``largest_width``, the diameter is the major axis less this share of
+            its excess over the minor: a tall (prolate) fruit's equator is its outline's minor
+            axis, and the outline alone does not tell tall from flat.
         trim: which regions of the mask whose depth lies off the fruit's sphere leave it before
             the outline is fitted (:func:`pomona.rgbd.trim.trim_to_sphere`).
         silhouette: the outline fit's options (:class:`pomona.rgbd.silhouette.SilhouetteConfig`).
@@ -125,6 +128,7 @@ class SizingConfig:
     mask_edge_px: float = 1.5
     disagreement: float = 0.5
     largest_width: bool = False
+    minor_weight: float = 0.0
     trim: MaskTrim = field(default_factory=MaskTrim)
     silhouette: SilhouetteConfig = field(default_factory=SilhouetteConfig)
 
@@ -138,3 +142,28 @@ class SizingConfig:
         """RANSAC parameters of a fruit's sphere: this config's inlier distance and size prior,
         with ``overrides`` (other :class:`pomona.fit.RansacParams` fields)."""
         return self.sphere.ransac(**overrides)
+
+
+# The field options of :func:`field_sizing`, chosen on the field-realism validation sets (seed
+# offsets 500 and 600 of ``bench_rgbd.py --realism field``; benchmarks/DECISIONS.md).
+FIELD_SIZING = {
+    "largest_width": True,
+    "minor_weight": 0.1,
+    "sphere_radius_rmse": 4.0,
+}
+FIELD_SILHOUETTE = {"snap_search_px": 4.0, "rim_tol_px": 1.5}
+
+
+def field_sizing(base: SizingConfig | None = None) -> SizingConfig:
+    """``base`` (default :class:`SizingConfig`) for a field segmenter's masks of fruit that hang
+    at any angle: the mask's edge searched for the colour edge on either side of it
+    (``silhouette.snap_search_px``: edges off the limb by 1-3 px either way), the outline's rim
+    found by consensus (``silhouette.rim_tol_px``: leaf bits taken in, shaded sides missed),
+    the diameter read as the outline's largest width (``largest_width``, ``minor_weight``: an
+    oblate fruit at any orientation) and a sphere's radius on field depth trusted less
+    (``sphere_radius_rmse``). The defaults keep to masks that follow the colour edge of fruit
+    hanging stem up, as the ideal benchmark's segmenters give them: there the two-sided search
+    and the largest width each cost (benchmarks/DECISIONS.md)."""
+    cfg = base or SizingConfig()
+    sil = replace(cfg.silhouette, **FIELD_SILHOUETTE)
+    return replace(cfg, silhouette=sil, **FIELD_SIZING)
