@@ -149,7 +149,8 @@ class SizingConfig:
 FIELD_SIZING = {
     "largest_width": True,
     "minor_weight": 0.1,
-    "sphere_radius_rmse": 4.0,
+    "sphere_radius_rmse": 6.0,
+    "mask_edge_px": 1.0,
 }
 FIELD_SILHOUETTE = {"snap_search_px": 4.0, "rim_tol_px": 1.5}
 
@@ -161,7 +162,8 @@ def field_sizing(base: SizingConfig | None = None) -> SizingConfig:
     found by consensus (``silhouette.rim_tol_px``: leaf bits taken in, shaded sides missed),
     the diameter read as the outline's largest width (``largest_width``, ``minor_weight``: an
     oblate fruit at any orientation) and a sphere's radius on field depth trusted less
-    (``sphere_radius_rmse``). The defaults keep to masks that follow the colour edge of fruit
+    (``sphere_radius_rmse``), and a mask edge left off the limb by less after the search
+    (``mask_edge_px``, what is stated). The defaults keep to masks that follow the colour edge of fruit
     hanging stem up, as the ideal benchmark's segmenters give them: there the two-sided search
     and the largest width each cost (benchmarks/DECISIONS.md)."""
     cfg = base or SizingConfig()
