@@ -15,11 +15,10 @@ from __future__ import annotations
 
 import math
 
-import cv2
 import numpy as np
 
 from pomona._jit import njit
-from pomona.rgbd.edges import CONTOUR_BIAS_PX
+from pomona.rgbd.edges import CONTOUR_BIAS_PX, lab_inputs, lab_profile
 
 __all__ = ["search_edges"]
 
@@ -47,34 +46,10 @@ def search_edges(
         points: (M, 2) float pixel (u, v) of contour pixels; normals: (M, 2) unit outward.
         color: (H, W, 3) uint8 RGB of the same image.
     """
-    lab = cv2.cvtColor(np.ascontiguousarray(color, dtype=np.uint8), cv2.COLOR_RGB2LAB)
     reach = float(search_px) + float(margin_px)
     t = np.arange(-reach, reach + 1e-9, _STEP)
-    return _search(
-        lab.astype(np.float32),
-        np.ascontiguousarray(points, dtype=float),
-        np.ascontiguousarray(normals, dtype=float),
-        t,
-        float(search_px),
-        float(min_contrast),
-    )
-
-
-@njit
-def _profile(lab, x0, y0, nx, ny, t, prof):
-    """Fill ``prof`` (T, 3) with bilinear L*a*b* samples at ``(x0, y0) + t * (nx, ny)`` (the
-    nearest pixel beyond the border)."""
-    h, w = lab.shape[0], lab.shape[1]
-    for j in range(len(t)):
-        x, y = x0 + t[j] * nx, y0 + t[j] * ny
-        xf, yf = math.floor(x), math.floor(y)
-        fx, fy = x - xf, y - yf
-        c0, c1 = min(max(xf, 0), w - 1), min(max(xf + 1, 0), w - 1)
-        r0, r1 = min(max(yf, 0), h - 1), min(max(yf + 1, 0), h - 1)
-        for c in range(3):
-            prof[j, c] = (1 - fy) * ((1 - fx) * lab[r0, c0, c] + fx * lab[r0, c1, c]) + fy * (
-                (1 - fx) * lab[r1, c0, c] + fx * lab[r1, c1, c]
-            )
+    lab, pts, nrm = lab_inputs(color, points, normals)
+    return _search(lab, pts, nrm, t, float(search_px), float(min_contrast))
 
 
 @njit
@@ -98,7 +73,7 @@ def _search(lab, points, normals, t, search_px, min_contrast):
     out = np.full(m, CONTOUR_BIAS_PX)
     half, side = _HALF, _SIDE
     for i in range(m):
-        _profile(lab, points[i, 0], points[i, 1], normals[i, 0], normals[i, 1], t, prof)
+        lab_profile(lab, points[i, 0], points[i, 1], normals[i, 0], normals[i, 1], t, prof)
         ref_in, ref_out = prof[0].copy(), prof[-1].copy()
         contrast = 0.0
         for c in range(3):

@@ -18,7 +18,14 @@ import numpy as np
 from pomona._jit import median, njit
 from pomona.errors import FitError, InputError
 
-__all__ = ["CONTOUR_BIAS_PX", "free_edges", "free_edges_with_normals", "snap_to_edges"]
+__all__ = [
+    "CONTOUR_BIAS_PX",
+    "free_edges",
+    "free_edges_with_normals",
+    "lab_inputs",
+    "lab_profile",
+    "snap_to_edges",
+]
 
 
 # Contour pixels are the centres of the mask's outermost pixels, which lie on average this far
@@ -174,16 +181,37 @@ def snap_to_edges(
         points: (M, 2) float pixel (u, v) of contour pixels; normals: (M, 2) unit outward.
         color: (H, W, 3) uint8 RGB of the same image.
     """
-    lab = cv2.cvtColor(np.ascontiguousarray(color, dtype=np.uint8), cv2.COLOR_RGB2LAB)
     t = np.arange(-inside_px, outside_px + 1e-9, 0.25)
-    return _edge_offsets(
+    lab, pts, nrm = lab_inputs(color, points, normals)
+    return _edge_offsets(lab, pts, nrm, t, float(min_contrast), float(min_shift_px))
+
+
+def lab_inputs(color: np.ndarray, points: np.ndarray, normals: np.ndarray):
+    """``(lab (H, W, 3) float32 CIE L*a*b* of the uint8 RGB ``color``, points (M, 2), normals
+    (M, 2))`` as the compiled edge loops take them (contiguous float64 points and normals)."""
+    lab = cv2.cvtColor(np.ascontiguousarray(color, dtype=np.uint8), cv2.COLOR_RGB2LAB)
+    return (
         lab.astype(np.float32),
         np.ascontiguousarray(points, dtype=float),
         np.ascontiguousarray(normals, dtype=float),
-        t,
-        float(min_contrast),
-        float(min_shift_px),
     )
+
+
+@njit
+def lab_profile(lab, x0, y0, nx, ny, t, prof):
+    """Fill ``prof`` (T, 3) with bilinear samples of ``lab`` (H, W, 3) at ``(x0, y0) + t (nx,
+    ny)`` for the offsets ``t`` (T,) (the nearest pixel beyond the border)."""
+    h, w = lab.shape[0], lab.shape[1]
+    for j in range(len(t)):
+        x, y = x0 + t[j] * nx, y0 + t[j] * ny
+        xf, yf = math.floor(x), math.floor(y)
+        fx, fy = x - xf, y - yf
+        c0, c1 = min(max(xf, 0), w - 1), min(max(xf + 1, 0), w - 1)
+        r0, r1 = min(max(yf, 0), h - 1), min(max(yf + 1, 0), h - 1)
+        for c in range(3):
+            prof[j, c] = (1 - fy) * ((1 - fx) * lab[r0, c0, c] + fx * lab[r0, c1, c]) + fy * (
+                (1 - fx) * lab[r1, c0, c] + fx * lab[r1, c1, c]
+            )
 
 
 @njit
@@ -191,22 +219,11 @@ def _edge_offsets(lab, points, normals, t, min_contrast, min_shift_px):
     """The loop of :func:`snap_to_edges` over the (M, 2) points: (M,) offsets, pixels. ``lab``
     (H, W, 3) float32 L*a*b*, sampled bilinearly (the nearest pixel beyond the border) at the
     offsets ``t`` (T,) along each normal."""
-    h, w = lab.shape[0], lab.shape[1]
     m, n_t = points.shape[0], len(t)
     prof = np.empty((n_t, 3))
     out = np.full(m, CONTOUR_BIAS_PX)
     for i in range(m):
-        for j in range(n_t):
-            x = points[i, 0] + t[j] * normals[i, 0]
-            y = points[i, 1] + t[j] * normals[i, 1]
-            x0, y0 = math.floor(x), math.floor(y)
-            fx, fy = x - x0, y - y0
-            c0, c1 = min(max(x0, 0), w - 1), min(max(x0 + 1, 0), w - 1)
-            r0, r1 = min(max(y0, 0), h - 1), min(max(y0 + 1, 0), h - 1)
-            for c in range(3):
-                prof[j, c] = (1 - fy) * ((1 - fx) * lab[r0, c0, c] + fx * lab[r0, c1, c]) + fy * (
-                    (1 - fx) * lab[r1, c0, c] + fx * lab[r1, c1, c]
-                )
+        lab_profile(lab, points[i, 0], points[i, 1], normals[i, 0], normals[i, 1], t, prof)
         d0, d1, d2 = prof[0, 0] - prof[-1, 0], prof[0, 1] - prof[-1, 1], prof[0, 2] - prof[-1, 2]
         c2 = d0 * d0 + d1 * d1 + d2 * d2
         if math.sqrt(c2) < min_contrast:
