@@ -41,6 +41,7 @@ from pomona.video.associate import (
 )
 from pomona.video.ball import BallConfig, ball_scale, detect_ball, instances_without_ball
 from pomona.video.calibrate import MarkerCalibrationConfig, camera_from_markers
+from pomona.video.crops import CropInstance
 from pomona.video.dense import (
     DenseConfig,
     DenseView,
@@ -328,7 +329,7 @@ def segment_keyframes(
         stored = load_stage(out / "masks" / f"{name}.json", key)
         if stored is not None:
             found[name] = tuple(
-                Instance.from_mask(decode_rle(i["mask_rle"]), i["score"], i["label"])
+                CropInstance.from_mask(decode_rle(i["mask_rle"]), i["score"], i["label"])
                 for i in stored["instances"]
             )
             reused += 1
@@ -340,7 +341,7 @@ def segment_keyframes(
                 segmenter = segmenter or _segmenter(cfg)
                 least = 0.0 if cfg.min_score is None else cfg.min_score
                 insts = [i for i in segmenter.segment(image) if i.score >= least]
-            found[name] = tuple(insts)
+            found[name] = tuple(CropInstance.from_mask(i.mask, i.score, i.label) for i in insts)
             rows = [
                 {"mask_rle": encode_rle(i.mask), "score": i.score, "label": i.label} for i in insts
             ]
@@ -427,7 +428,7 @@ def keyframe_views(rec, kf, instances, und) -> tuple[list[View], list[str]]:
         if f not in rec.cam_from_world:
             continue
         insts = tuple(
-            Instance.from_mask(m, i.score, i.label)
+            CropInstance.from_mask(m, i.score, i.label)
             for i in instances[name]
             if (m := und.mask(i.mask)).any()
         )

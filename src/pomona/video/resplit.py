@@ -25,6 +25,7 @@ from pomona._rng import RngLike, as_rng
 from pomona.errors import InputError
 from pomona.segment2d import Instance
 from pomona.video.associate import FruitTrack, View, projected_disc
+from pomona.video.crops import CropInstance
 from pomona.video.outline import mask_outline
 
 __all__ = [
@@ -77,7 +78,7 @@ def split_by_spheres(
     """
     cfg = config or ResplitConfig()
     insts = [list(v.instances) for v in views]
-    extra: list[list[Instance]] = [[] for _ in views]
+    extra: list[list[CropInstance]] = [[] for _ in views]
     n_cut = 0
     for track, (c, r) in zip(tracks, spheres, strict=True):
         for vi, k in track.members:
@@ -92,8 +93,8 @@ def split_by_spheres(
             kept = inst.mask & ~beyond
             if not pieces or kept.sum() < cfg.min_area_px:
                 continue
-            insts[vi][k] = Instance.from_mask(kept, inst.score, inst.label)
-            extra[vi] += [Instance.from_mask(p, inst.score, inst.label) for p in pieces]
+            insts[vi][k] = CropInstance.from_mask(kept, inst.score, inst.label)
+            extra[vi] += [CropInstance.from_mask(p, inst.score, inst.label) for p in pieces]
             n_cut += 1
     out = [
         View(v.name, v.cam_from_world, v.intrinsics, tuple(insts[i] + extra[i]))
@@ -168,11 +169,14 @@ def split_by_circles(
     gen = as_rng(rng)
     out, n_cut = [], 0
     for v in views:
-        insts: list[Instance] = []
+        insts: list[Instance | CropInstance] = []
         for inst in v.instances:
             parts = split_instance(inst.mask, cfg, gen)
             n_cut += len(parts) > 1
-            insts += [Instance.from_mask(m, inst.score, inst.label) for m in parts]
+            if len(parts) == 1:
+                insts.append(inst)
+            else:
+                insts += [CropInstance.from_mask(m, inst.score, inst.label) for m in parts]
         out.append(View(v.name, v.cam_from_world, v.intrinsics, tuple(insts)))
     return out, n_cut
 

@@ -1,0 +1,70 @@
+"""A fruit instance kept as the crop of its box: a video's keyframes hold thousands of them.
+
+At 1920x1080 a full-frame bool mask is 2 MB, and 120 keyframes of a tree hold about 2000 fruit
+instances: 4 GB for one copy of the masks. :class:`CropInstance` keeps only the box's pixels and
+gives the full-frame :attr:`~CropInstance.mask` on demand, so the video road's stages (which
+read ``instance.mask``, ``box_xyxy``, ``score``, ``label`` and ``area``, as of
+:class:`pomona.segment2d.Instance`) take it in its place.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from pomona.errors import InputError
+
+__all__ = ["CropInstance"]
+
+
+@dataclass(frozen=True, eq=False)
+class CropInstance:
+    """One fruit found in an image, stored as the crop of its box.
+
+    Attributes:
+        crop: (h, w) bool, the mask within its box (rows ``y0 .. y0 + h - 1``, columns
+            ``x0 .. x0 + w - 1`` of the image).
+        origin: ``(y0, x0)`` pixels, the box's top-left corner.
+        shape: ``(H, W)`` pixels, the image's size.
+        score: confidence in [0, 1].
+        label: class name.
+    """
+
+    crop: np.ndarray
+    origin: tuple[int, int]
+    shape: tuple[int, int]
+    score: float
+    label: str = "fruit"
+
+    @classmethod
+    def from_mask(cls, mask: np.ndarray, score: float, label: str = "fruit") -> CropInstance:
+        """The instance of ``mask`` ((H, W) bool, not empty), cropped to its tight box."""
+        mask = np.asarray(mask, dtype=bool)
+        rows = np.flatnonzero(mask.any(axis=1))
+        if rows.size == 0:
+            raise InputError("CropInstance.from_mask: the mask is empty")
+        cols = np.flatnonzero(mask.any(axis=0))
+        crop = mask[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1].copy()
+        return cls(crop, (int(rows[0]), int(cols[0])), mask.shape, float(score), label)
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(H, W) bool, the full-frame mask (made anew at each call)."""
+        full = np.zeros(self.shape, dtype=bool)
+        y0, x0 = self.origin
+        full[y0 : y0 + self.crop.shape[0], x0 : x0 + self.crop.shape[1]] = self.crop
+        return full
+
+    @property
+    def box_xyxy(self) -> np.ndarray:
+        """(4,) float64 ``(x0, y0, x1, y1)``, inclusive-exclusive, as ``Instance.box_xyxy``."""
+        y0, x0 = self.origin
+        h, w = self.crop.shape
+        return np.array([x0, y0, x0 + w, y0 + h], dtype=np.float64)
+
+    @cached_property
+    def area(self) -> int:
+        """Number of mask pixels."""
+        return int(np.count_nonzero(self.crop))
