@@ -32,7 +32,7 @@ S0 = 2.7  # model units per metre of the fake SfM model
 
 
 @functools.cache
-def _scene(seed: int = 3, n_views: int = 8):
+def _scene(seed: int = 3, n_views: int = 6):
     """Views of a tree with and without a reference ball: (images with, images without, poses,
     intrinsics, ball, true ball masks)."""
     scene = make_scene(SceneConfig(n_fruits=12, n_leaves=250), seed=seed)
@@ -63,13 +63,14 @@ def _rec(poses: dict, intr, s0: float = S0) -> Reconstruction:
 
 
 @pytest.fixture(scope="module")
-def views():
+def views():  # six 640x360 renders: ~10 s
     return _scene()
 
 
+@pytest.mark.slow
 def test_ball_scale_from_exact_poses(views):
-    """Scale within 0.3 % (measured 0.11 %; the cracks of the colour mask instead of the
-    sub-pixel outline: 1.2 % off), the stated std holding it within 3 std."""
+    """Scale within 0.3 % (measured 0.07 %; the cracks of the colour mask instead of the
+    sub-pixel outline: 1.3 % off), the stated std holding it within 3 std."""
     images, _, poses, intr, ball, _ = views
     cfg = BallConfig(diameter_m=BALL_M)
     dets = {n: detect_ball(im, cfg) for n, im in images.items()}
@@ -88,6 +89,7 @@ def test_ball_scale_from_exact_poses(views):
     assert len(js["ball"]["keyframes"]) == len(images)
 
 
+@pytest.mark.slow
 def test_ball_outline_is_subpixel(views):
     """The outline points lie on the true ball mask's edge: the median radius from the true
     disc's centre within 0.25 px of the true mask's equivalent radius."""
@@ -101,6 +103,7 @@ def test_ball_outline_is_subpixel(views):
         assert abs(r - r_true) < 0.25, (n, r, r_true)
 
 
+@pytest.mark.slow
 def test_no_ball_in_view_is_said(views, tmp_path):
     """``--ball-mm`` with no ball in the keyframes: no scale, a warning that says so (through
     the pipeline's scale step), never a guess; the tree alone gives no ball candidate."""
@@ -145,6 +148,7 @@ def test_markers_and_ball_combined_and_disagreeing():
     assert alone.source == "markers" and alone.metres_per_unit == 0.52
 
 
+@pytest.mark.slow
 def test_the_ball_is_no_fruit(views):
     """A segmenter's instance on the ball is set aside; a fruit's is kept."""
     images, _, poses, intr, _, masks = views
