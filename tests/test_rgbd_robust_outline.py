@@ -102,7 +102,15 @@ def test_an_oblate_fruit_is_sized_to_its_equator_at_any_tilt(tilt):
         assert 2 * a - old.diameter > 0.008
 
 
-def test_a_leaf_bit_the_mask_took_in_is_left_out_of_the_rim():
+@pytest.mark.parametrize(
+    "kind, degradation",
+    [
+        ("leaf bit", dict(edge_px=(0.0, 0.0), leaf_bit_prob=1.0, shaded_prob=0.0)),
+        ("shaded side cut", dict(edge_px=(0.0, 0.0), leaf_bit_prob=0.0, shaded_prob=1.0)),
+        ("all (edges 1-3 px off)", {}),
+    ],
+)
+def test_a_field_mask_is_sized_to_the_fruit_rim(kind, degradation):
     from pomona.camera import CameraIntrinsics
     from pomona.synth.realism import MaskDegradation, degrade_mask
 
@@ -114,16 +122,17 @@ def test_a_leaf_bit_the_mask_took_in_is_left_out_of_the_rim():
     color[fruit] = (170, 30, 30)
     color = cv2.GaussianBlur(color, (0, 0), 0.6)
     true_px = 0.04 / math.sqrt(1 - 0.04**2) * cam.fx
-    leaf = MaskDegradation(edge_px=(0.0, 0.0), leaf_bit_prob=1.0, shaded_prob=0.0)
+    settings = MaskDegradation(**degradation)
     err, plain = [], []
     for seed in range(8):
-        mask = degrade_mask(fruit, seed, leaf, color)
-        for rim, out in ((1.0, err), (0.0, plain)):
+        mask = degrade_mask(fruit, seed, settings, color)
+        for rim, out in ((1.5, err), (0.0, plain)):
             sil = fit_silhouette(mask, cam, depth, color=color, snap_search_px=4.0, rim_tol_px=rim)
             out.append(max(sil.tan_axes) * cam.fx - true_px)
-    assert np.max(np.abs(err)) < 0.4  # pixels of half-width
-    # Without the rim's consensus the bulge widens the outline.
-    assert np.max(plain) > 1.5
+    assert np.max(np.abs(err)) < 0.4, kind  # pixels of half-width (a pixel is 1 mm here)
+    if kind == "leaf bit":
+        # Without the rim's consensus the bulge widens the outline.
+        assert np.max(plain) > 1.5
 
 
 def test_field_sizing_reads_a_tilted_flat_fruit_near_its_equator():
