@@ -58,6 +58,15 @@ class BallConfig:
         min_contrast: a profile counts when its outside lies below the ball's inside level by at
             least this share of the inside level's contrast.
         min_views: keyframes the ball must be found in.
+        linear: locate the outline on linear RGB (a pixel half ball is half way in linear
+            light); False: on the encoded values (a video codec mixes its chroma so). On the
+            benchmark's mp4 videos (``benchmarks/DECISIONS.md``) neither is right throughout:
+            scale errors linear -0.02 / +0.73 / +0.54 / +0.68 %, encoded -0.06 / -0.25 / -0.27 /
+            -0.77 %; on their lossless frames linear +0.08 / +0.27 / +0.16 / +0.08 %.
+        edge_px: an offset of the ball's outline that every keyframe shares, pixels (the video
+            codec's chroma: on the benchmark's mp4 videos the ball's outline lay up to 0.11 px
+            inside that of the same keyframes' lossless frames, 0.02 px outside on one); twice
+            it over the ball's diameter in pixels joins the stated relative uncertainty.
         match_px, match_size: a keyframe's blob agrees with a triangulated ball when its centre
             lies within ``max(match_px, 0.25 * radius)`` pixels of the projected centre and its
             radius within this share of the predicted radius.
@@ -75,6 +84,8 @@ class BallConfig:
     min_views: int = 3
     match_px: float = 3.0
     match_size: float = 0.3
+    linear: bool = True
+    edge_px: float = 0.1
 
     def __post_init__(self) -> None:
         d = self.diameter_m
@@ -115,8 +126,10 @@ class BallFit:
         center: (3,) float64 model units.
         diameter: model units.
         diameter_std: its standard uncertainty, model units (the larger of the fit's covariance
-            and the spread of the views' own diameters / sqrt(views)).
+            and the spread of the views' own diameters / sqrt(views), with ``edge_std``).
         fit_std, spread_std: the two, model units.
+        edge_std: the shared outline offset's part (:attr:`BallConfig.edge_px`), model units;
+            added to the larger of the two.
         views: image names the ball's outline was fitted in.
         rms_px: RMS outline residual, pixels.
     """
@@ -126,6 +139,7 @@ class BallFit:
     diameter_std: float
     fit_std: float
     spread_std: float
+    edge_std: float
     views: tuple[str, ...]
     rms_px: float
 
@@ -139,11 +153,13 @@ def _hue_direction(hue_deg: float) -> np.ndarray:
     return math.cos(h) * e1 + math.sin(h) * e2
 
 
-def _contrast(image: np.ndarray, hue_deg: float) -> np.ndarray:
-    """(H, W) float32: linear RGB along the hue's direction (linear in a pixel's ball share)."""
+def _contrast(image: np.ndarray, hue_deg: float, linear: bool = True) -> np.ndarray:
+    """(H, W) float32: RGB along the hue's direction: linear RGB (linear in a pixel's share of
+    the ball's light), or the encoded values (``linear`` False: as a video codec mixes chroma)."""
     x = image.astype(np.float32) / 255.0
-    lin = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
-    return (lin @ _hue_direction(hue_deg).astype(np.float32)).astype(np.float32)
+    if linear:
+        x = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+    return (x @ _hue_direction(hue_deg).astype(np.float32)).astype(np.float32)
 
 
 def _colour_mask(image: np.ndarray, cfg: BallConfig) -> np.ndarray:
@@ -175,7 +191,7 @@ def detect_ball(image: np.ndarray, cfg: BallConfig = BallConfig()) -> tuple[Ball
         if fill < cfg.min_fill:
             continue
         if contrast is None:
-            contrast = _contrast(img, BALL_HUES_DEG[cfg.color])
+            contrast = _contrast(img, BALL_HUES_DEG[cfg.color], cfg.linear)
         c = np.array([cx, cy], float)
         edge = _edge_points(contrast, blob, c, r, cfg)
         if len(edge) >= 8:
@@ -298,8 +314,12 @@ def locate_ball(
     return {n: cands[n][k] for n, k in best.items()}
 
 
-def fit_ball(rec: Reconstruction, found: Mapping[str, BallDetection]) -> BallFit:
-    """The ball's sphere in model units: tangent to the viewing cones of its outlines.
+def fit_ball(
+    rec: Reconstruction, found: Mapping[str, BallDetection], edge_px: float = 0.0
+) -> BallFit:
+    """The ball's sphere in model units: tangent to the viewing cones of its outlines
+    (``edge_px``: an outline offset all views share, pixels, added to the diameter's std as
+    ``2 * edge_px`` over its median diameter in pixels).
 
     Raises:
         FitError: the outlines fit no sphere (too few views with an outline, parallel rays).
@@ -323,12 +343,16 @@ def fit_ball(rec: Reconstruction, found: Mapping[str, BallDetection]) -> BallFit
     spread = _view_spread(obs, [fit.views_used], fit.center, k)
     d_fit = fit.diameter_std / k
     diameter = fit.diameter / k
+    depth = [(o.cam_from_world[:, :3] @ fit.center + o.cam_from_world[:, 3])[2] for o in obs]
+    d_px = rec.intrinsics.fx * fit.diameter / float(np.median(depth))
+    shared = 2.0 * edge_px / d_px * diameter
     return BallFit(
         center=fit.center / k,
         diameter=diameter,
-        diameter_std=max(d_fit, spread),
+        diameter_std=float(np.hypot(np.nanmax([d_fit, spread]), shared)),
         fit_std=d_fit,
         spread_std=spread,
+        edge_std=shared,
         views=tuple(names[i] for i in fit.views_used),
         rms_px=fit.rms_px,
     )
@@ -389,7 +413,7 @@ def ball_scale(
         log.warning("%s", why)
         return ScaleResult(source="none", warning=why), None
     try:
-        fit = fit_ball(rec, found)
+        fit = fit_ball(rec, found, cfg.edge_px)
     except (FitError, InputError) as exc:
         why = f"reference ball seen in {len(found)} keyframes but its outlines fit no sphere: {exc}"
         log.warning("%s", why)
@@ -405,6 +429,7 @@ def ball_scale(
         "diameter_std_model": fit.diameter_std,
         "fit_std_model": fit.fit_std,
         "spread_std_model": fit.spread_std,
+        "edge_std_model": fit.edge_std,
         "metres_per_unit": scale,
         "std": std,
         "rms_px": fit.rms_px,
