@@ -3,7 +3,7 @@
 Layout of ``OUT``::
 
     fruits.json, fruits.csv   one record per fruit (:mod:`pomona.io.records`), world frame
-    cameras.json              {"intrinsics", "units", "frames": [{"image", "R", "t"}]}:
+    cameras.json              {"intrinsics" (with "source"), "units", "frames": [{"image", "R", "t"}]}:
                               x_cam = R @ x_world + t, metres (model units without a scale)
     scale.json                how the metric scale was found (:class:`ScaleResult.to_json`)
     clouds/sparse.ply         the SfM points, world frame
@@ -56,6 +56,7 @@ def camera_doc(result: VideoResult, frame_names: bool) -> dict:
     intr = dict(rec.intrinsics.to_open3d_dict())
     intr["camera_model"] = rec.camera_model
     intr["dist_coeffs"] = [float(v) for v in rec.dist_coeffs]
+    intr["source"] = result.scale.intrinsics_source  # file, exif, markers or self-calibrated
     doc = {
         "intrinsics": intr,
         "units": "m" if result.scale.world_from_model is not None else "model",

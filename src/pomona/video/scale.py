@@ -322,8 +322,8 @@ def _finite(v: float | None) -> float | None:
     return float(v) if v is not None and math.isfinite(v) else None
 
 
-def _no_scale(why: str) -> ScaleResult:
-    log.warning("no metric scale: %s; results stay in model units", why)
+def _no_scale(why: str, level: int = logging.WARNING) -> ScaleResult:
+    log.log(level, "no metric scale from markers: %s", why)
     return ScaleResult(source="none", warning=f"{why}; results are in model units, not metres")
 
 
@@ -344,8 +344,8 @@ def marker_scale(
         The scale (``source="markers"``), or ``source="none"`` with a ``warning`` when no marker
         side was given or no marker could be triangulated.
     """
-    if config.marker_side_m is None:
-        return _no_scale("no marker size given")
+    if config.marker_side_m is None:  # not asked for: a ball may give the scale
+        return _no_scale("no marker size given", logging.INFO)
     corners = _triangulate_markers(rec, detections, config)
     lengths = {i: _marker_lengths(c) for i, c in corners.items()}
     lengths = {i: v for i, v in lengths.items() if v.size}
