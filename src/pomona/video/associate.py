@@ -381,48 +381,81 @@ def _disc_match(disc: _Disc, uv: np.ndarray, rho: float, cfg: AssociateConfig) -
     return float(np.mean(d2 <= reach * reach))
 
 
-def _disc_arrays(row: list[_Disc], cfg: AssociateConfig) -> tuple[np.ndarray, np.ndarray]:
-    """A view's disc centres (n, 2) and ray gates (n,), pixels."""
-    centers = np.array([d.center_px for d in row]).reshape(-1, 2)
-    gates = cfg.gate_px + cfg.gate_radius_frac * np.array([d.radius_px for d in row])
-    return centers, gates
+@dataclass(frozen=True)
+class _AllDiscs:
+    """Every view's camera and every disc, stacked, for :func:`_support`.
+
+    ``rot`` (V, 3, 3), ``trans`` (V, 3), ``focal`` (V, 4) ``fx, fy, cx, cy``; ``flat`` the
+    discs view by view, ``centers`` (N, 2) and ``gates`` (N,) pixels, ``view_of`` (N,)."""
+
+    rot: np.ndarray
+    trans: np.ndarray
+    focal: np.ndarray
+    flat: list
+    centers: np.ndarray
+    gates: np.ndarray
+    view_of: np.ndarray
+
+
+def _all_discs(views: Sequence[View], discs, cfg: AssociateConfig) -> _AllDiscs:
+    flat = [d for row in discs for d in row]
+    cams = np.array([v.cam_from_world for v in views])
+    focal = np.array(
+        [[v.intrinsics.fx, v.intrinsics.fy, v.intrinsics.cx, v.intrinsics.cy] for v in views]
+    )
+    return _AllDiscs(
+        rot=cams[:, :, :3],
+        trans=cams[:, :, 3],
+        focal=focal.reshape(-1, 4),
+        flat=flat,
+        centers=np.array([d.center_px for d in flat]).reshape(-1, 2),
+        gates=cfg.gate_px + cfg.gate_radius_frac * np.array([d.radius_px for d in flat]),
+        view_of=np.array([d.view for d in flat], dtype=int),
+    )
+
+
+def _project_all(alld: _AllDiscs, c: np.ndarray, r: float):
+    """:func:`projected_disc` of the sphere ``(c, r)`` in every view at once: (V, 2) centres,
+    (V,) radii, (V,) whether the sphere lies wholly in front of the view."""
+    pc = np.einsum("vij,j->vi", alld.rot, c) + alld.trans
+    D = np.linalg.norm(pc, axis=1)
+    ok = (pc[:, 2] > r) & (r < D)
+    z = np.where(ok, pc[:, 2], 1.0)
+    fx, fy, cx, cy = alld.focal.T
+    uv = np.stack([fx * pc[:, 0] / z + cx, fy * pc[:, 1] / z + cy], axis=1)
+    with np.errstate(invalid="ignore"):
+        rho = 0.5 * (fx + fy) * np.tan(np.arcsin(np.clip(r / D, 0.0, 1.0))) * D / z
+    return uv, rho, ok
 
 
 def _support(
-    views: Sequence[View],
-    discs,
     c,
     r,
     taken: set,
     cfg: AssociateConfig,
     points: frozenset,
-    arrays: list[tuple[np.ndarray, np.ndarray]],
+    alld: _AllDiscs,
 ) -> list[tuple[_Disc, float]]:
     """For each view, of the free instances inside the sphere's projected disc, the one whose
     disc centre lies nearest the projected centre (relative to its gate), with ``1 - that``
-    (``arrays``: each view's disc centres and gates, :func:`_disc_arrays`)."""
-    out = []
-    for vi, view in enumerate(views):
-        proj = projected_disc(view, c, r)
-        if proj is None or not discs[vi]:
+    (``alld``: the views and discs stacked, :func:`_all_discs`)."""
+    if not alld.flat:
+        return []
+    uv, rho, ok = _project_all(alld, c, r)
+    vo = alld.view_of
+    offs = np.hypot(alld.centers[:, 0] - uv[vo, 0], alld.centers[:, 1] - uv[vo, 1]) / alld.gates
+    best: dict[int, tuple[_Disc, float]] = {}
+    for k in np.flatnonzero(ok[vo] & (offs <= 1.0)):
+        d, off = alld.flat[k], float(offs[k])
+        if (d.view, d.index) in taken or (d.view in best and off >= best[d.view][1]):
             continue
-        uv, rho = proj
-        centers, gates = arrays[vi]
-        offs = np.hypot(centers[:, 0] - uv[0], centers[:, 1] - uv[1]) / gates
-        best, best_key = None, math.inf
-        for k in np.flatnonzero(offs <= 1.0):
-            d, off = discs[vi][k], float(offs[k])
-            if (d.view, d.index) in taken:
-                continue
-            share = _disc_match(d, uv, rho, cfg)
-            need = cfg.containment
-            if points and len(d.points & points) >= cfg.min_shared_points:
-                need = 0.5 * cfg.containment
-            if share >= need and off < best_key:
-                best, best_key = d, off
-        if best is not None:
-            out.append((best, 1.0 - best_key))
-    return out
+        share = _disc_match(d, uv[d.view], float(rho[d.view]), cfg)
+        need = cfg.containment
+        if points and len(d.points & points) >= cfg.min_shared_points:
+            need = 0.5 * cfg.containment
+        if share >= need:
+            best[d.view] = (d, off)
+    return [(d, 1.0 - off) for _, (d, off) in sorted(best.items())]
 
 
 def _consistent(members: list[_Disc], views: Sequence[View], cfg: AssociateConfig) -> list[_Disc]:
@@ -499,23 +532,23 @@ def _greedy_tracks(views, discs, hyps, cfg: AssociateConfig) -> list[list[_Disc]
     """Hypotheses by support: each takes its free instances, is triangulated again from them and
     takes its support again among the free ones."""
     taken: set = set()
-    arrays = [_disc_arrays(row, cfg) for row in discs]
+    alld = _all_discs(views, discs, cfg)
     scored = []
     for c, r in hyps:
-        sup = _support(views, discs, c, r, taken, cfg, frozenset(), arrays)
+        sup = _support(c, r, taken, cfg, frozenset(), alld)
         if len(sup) >= cfg.min_views:
             scored.append((len(sup), sum(s for _, s in sup), c, r))
     scored.sort(key=lambda h: (-h[0], -h[1]))
     tracks = []
     for _, _, c, r in scored:
-        sup = _support(views, discs, c, r, taken, cfg, frozenset(), arrays)
+        sup = _support(c, r, taken, cfg, frozenset(), alld)
         if len(sup) < cfg.min_views:
             continue
         members = [d for d, _ in sup]
         for _ in range(2):
             c, r = _triangulate(_consistent(members, views, cfg), views)
             pts = frozenset().union(*(d.points for d in members))
-            sup = _support(views, discs, c, r, taken, cfg, pts, arrays)
+            sup = _support(c, r, taken, cfg, pts, alld)
             if len(sup) < cfg.min_views:
                 break
             members = [d for d, _ in sup]
