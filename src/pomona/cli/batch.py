@@ -49,6 +49,13 @@ def register(subparsers) -> None:
     p.add_argument(
         "--no-track", action="store_true", help="RGB-D road: count every frame's fruits alone"
     )
+    p.add_argument(
+        "--sizing",
+        choices=["ideal", "field"],
+        default="ideal",
+        help="RGB-D road: the sizing profile, as pomona rgbd --sizing (ideal, default; field for "
+        "a real sensor's frames)",
+    )
     p.add_argument("--redo", action="store_true", help="run complete trees again too")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -69,7 +76,9 @@ def run(args: argparse.Namespace) -> int:
         write_orchard_tables,
     )
     from pomona.orchard.run import dashboard
+    from pomona.pipelines.rgbd import RGBDConfig
     from pomona.report.orchard import write_orchard_report
+    from pomona.rgbd.sizing_config import sizing_profile
 
     if not getattr(args, "verbose", 0):  # Dask's INFO lines (workers starting, closing)
         logging.getLogger("distributed").setLevel(logging.WARNING)
@@ -77,7 +86,12 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} exists and is not a folder")
     trees = read_manifest(args.manifest, road=args.road)
-    settings = OrchardSettings(seed=args.seed, every=args.every, track=not args.no_track)
+    settings = OrchardSettings(
+        rgbd=RGBDConfig(sizing=sizing_profile(args.sizing)),
+        seed=args.seed,
+        every=args.every,
+        track=not args.no_track,
+    )
     out.mkdir(parents=True, exist_ok=True)
     with cluster_client(args.scheduler, args.workers) as client:
         n = len(client.scheduler_info()["workers"])

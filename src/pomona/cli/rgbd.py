@@ -5,8 +5,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from typing import TYPE_CHECKING
 
 from pomona.camera import PRESETS
+
+if TYPE_CHECKING:
+    from pomona.rgbd.sizing_config import SizingConfig
 
 
 def register(subparsers) -> None:
@@ -97,12 +101,22 @@ def _road_options(p) -> None:
         help="admissible fruit diameters (30 140)",
     )
     p.add_argument(
+        "--sizing",
+        choices=["ideal", "field"],
+        default="ideal",
+        help="the sizing profile: ideal (default) for masks that follow the fruit's colour edge "
+        "and fruit hanging stem up, as on the simulator's renders; field for a real sensor's "
+        "frames: the mask's edge searched on both sides for the colour edge, the outline's rim "
+        "by consensus (leaf bits, missed shaded sides left out), the diameter as the outline's "
+        "largest width (fruit at any angle); see README",
+    )
+    p.add_argument(
         "--mask-edge-px",
         type=float,
-        default=1.5,
+        default=None,
         metavar="PX",
         help="how far the masks' edges may lie off the fruit's limb, pixels, stated in every "
-        "size's uncertainty (1.5; 0 for exact masks)",
+        "size's uncertainty (the profile's: 1.5 ideal, 1.0 field; 0 for exact masks)",
     )
     p.add_argument(
         "--cluster",
@@ -157,12 +171,11 @@ def build_config(args: argparse.Namespace):
     from pomona.errors import InputError
     from pomona.pipelines.rgbd import RGBDConfig
     from pomona.rgbd.separate import SeparateConfig
-    from pomona.rgbd.sizing import SizePrior, SizingConfig
 
     lo, hi = args.diameter_range_mm
     if not 0 < lo < hi:
         raise InputError(f"--diameter-range-mm needs 0 < MIN < MAX, got {lo} {hi}")
-    if not 0 <= args.mask_edge_px <= 20:
+    if args.mask_edge_px is not None and not 0 <= args.mask_edge_px <= 20:
         raise InputError(f"--mask-edge-px needs 0 <= PX <= 20, got {args.mask_edge_px}")
     seg_opts = {}
     learned = args.segmenter in ("maskrcnn", "color+maskrcnn")
@@ -189,11 +202,23 @@ def build_config(args: argparse.Namespace):
                 "never" if args.no_cluster else args.cluster
             ]
         ),
-        sizing=SizingConfig(
-            prior=SizePrior(lo / 1000, hi / 1000), mask_edge_px=float(args.mask_edge_px)
-        ),
+        sizing=sizing_options(args.sizing, (lo / 1000, hi / 1000), args.mask_edge_px),
         pointnet=_pointnet(args.pointnet),
     )
+
+
+def sizing_options(
+    profile: str, range_m: tuple[float, float], mask_edge_px: float | None
+) -> SizingConfig:
+    """The sizing stage's settings: the profile ``profile`` (``ideal`` or ``field``) with the
+    admissible diameters ``range_m`` (metres) and, when given, the stated mask edge (pixels)."""
+    from pomona.rgbd.sizing_config import SizingConfig, sizing_profile
+    from pomona.rgbd.sphere import SizePrior
+
+    cfg = sizing_profile(profile, SizingConfig(prior=SizePrior(*range_m)))
+    if mask_edge_px is not None:
+        cfg = dataclasses.replace(cfg, mask_edge_px=float(mask_edge_px))
+    return cfg
 
 
 def _pointnet(path: str | None) -> str | None:

@@ -9,12 +9,20 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 
+from pomona.errors import InputError
 from pomona.fit import RansacParams
 from pomona.rgbd.cone import SilhouetteConfig
 from pomona.rgbd.sphere import SizePrior, SphereModel
 from pomona.rgbd.trim import MaskTrim
 
-__all__ = ["FIELD_SILHOUETTE", "FIELD_SIZING", "SizingConfig", "field_sizing"]
+__all__ = [
+    "FIELD_SILHOUETTE",
+    "FIELD_SIZING",
+    "SIZING_PROFILES",
+    "SizingConfig",
+    "field_sizing",
+    "sizing_profile",
+]
 
 
 @dataclass(frozen=True)
@@ -169,3 +177,18 @@ def field_sizing(base: SizingConfig | None = None) -> SizingConfig:
     cfg = base or SizingConfig()
     sil = replace(cfg.silhouette, **FIELD_SILHOUETTE)
     return replace(cfg, silhouette=sil, **FIELD_SIZING)
+
+
+#: The sizing profiles a user picks by name (``pomona rgbd --sizing``): ``ideal``, the defaults,
+#: for masks that follow the colour edge (the simulator's exact renders, a segmenter trained on
+#: them); ``field``, :func:`field_sizing`, for a real sensor's frames and a field segmenter's masks.
+SIZING_PROFILES = ("ideal", "field")
+
+
+def sizing_profile(name: str, base: SizingConfig | None = None) -> SizingConfig:
+    """``base`` (default :class:`SizingConfig`) under the profile ``name`` of
+    :data:`SIZING_PROFILES`."""
+    if name not in SIZING_PROFILES:
+        raise InputError(f"sizing profile {name!r}: not one of {', '.join(SIZING_PROFILES)}")
+    base = base or SizingConfig()
+    return field_sizing(base) if name == "field" else base

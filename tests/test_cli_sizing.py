@@ -1,0 +1,56 @@
+"""``pomona rgbd --sizing``: the sizing profile chosen by name, its settings, and a field frame."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from pomona.cli.main import build_parser, main
+from pomona.cli.rgbd import build_config
+from pomona.errors import InputError
+from pomona.rgbd.sizing_config import SizingConfig, sizing_profile
+
+
+def _config(*extra: str):
+    return build_config(build_parser().parse_args(["rgbd", "seq", "--out", "o", *extra]))
+
+
+def test_ideal_profile_is_the_default_sizing():
+    cfg = _config().sizing
+    assert cfg == SizingConfig(prior=cfg.prior)
+    assert cfg.mask_edge_px == 1.5 and not cfg.largest_width
+
+
+def test_field_profile_settings_and_an_explicit_mask_edge():
+    cfg = _config("--sizing", "field").sizing
+    assert cfg.largest_width and cfg.silhouette.snap_search_px == 4.0
+    assert cfg.silhouette.rim_tol_px == 1.5 and cfg.mask_edge_px == 1.0
+    cfg = _config("--sizing", "field", "--mask-edge-px", "0.5", "--diameter-range-mm", "40", "90")
+    assert cfg.sizing.mask_edge_px == 0.5 and cfg.sizing.largest_width
+    assert cfg.sizing.prior.radius_bounds == pytest.approx((0.02, 0.045))
+
+
+def test_unknown_profile_is_a_clear_error():
+    with pytest.raises(InputError, match="not one of ideal, field"):
+        sizing_profile("lab")
+
+
+def test_field_profile_on_a_field_frame(tmp_path: Path, capsys):
+    """A field-realistic Azure Kinect frame (ToF depth on its own grid, irregular fruit at any
+    angle) through the colour segmenter: with ``--sizing field`` the radius RMSE is 1.02 mm on
+    this frame (the ideal profile: 2.27 mm)."""
+    seq, out = tmp_path / "seq", tmp_path / "out"
+    synth = ["synth", "rgbd", "--frames", "1", "--sensor", "azure_kinect", "--seed", "3",
+             "--fruits", "8", "--leaves", "120", "--cultivars", "red", "--lighting", "cloudy",
+             "--resolution", "960x540", "--realism", "field", "--out", str(seq)]  # fmt: skip
+    assert main(synth) == 0
+    assert main(["rgbd", str(seq), "--out", str(out), "--sizing", "field", "--quiet"]) == 0
+    options = json.loads((out / "fruits.json").read_text())["options"]
+    assert options["sizing"]["largest_width"] is True
+    capsys.readouterr()
+    assert main(["evaluate", str(out), "--truth", str(seq / "truth.json")]) == 0
+    metrics = json.loads((out / "evaluation.json").read_text())["overall"]
+    assert metrics["recall"] >= 0.85 and metrics["precision"] >= 0.95
+    assert metrics["radius_rmse_mm"] <= 1.6
