@@ -31,7 +31,7 @@ import numpy as np
 from pomona.errors import FitError, InputError
 from pomona.segment2d import Instance
 from pomona.video.outline import OutlineConfig, OutlineObservation, fit_outline_sphere
-from pomona.video.scale import ScaleResult, triangulate_point
+from pomona.video.scale import ScaleResult, srgb_to_linear, triangulate_point
 from pomona.video.sfm import Reconstruction
 
 log = logging.getLogger(__name__)
@@ -156,9 +156,7 @@ def _hue_direction(hue_deg: float) -> np.ndarray:
 def _contrast(image: np.ndarray, hue_deg: float, linear: bool = True) -> np.ndarray:
     """(H, W) float32: RGB along the hue's direction: linear RGB (linear in a pixel's share of
     the ball's light), or the encoded values (``linear`` False: as a video codec mixes chroma)."""
-    x = image.astype(np.float32) / 255.0
-    if linear:
-        x = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+    x = srgb_to_linear(image) if linear else image.astype(np.float32) / 255.0
     return (x @ _hue_direction(hue_deg).astype(np.float32)).astype(np.float32)
 
 

@@ -126,7 +126,7 @@ def detect_markers(
     ids = ids.ravel().astype(int)
     unique, counts = np.unique(ids, return_counts=True)
     once = set(unique[counts == 1].tolist())
-    intensity = _linear(gray) if settings.linearize_srgb else gray.astype(np.float32)
+    intensity = srgb_to_linear(gray) if settings.linearize_srgb else gray.astype(np.float32)
     out = []
     for c, i in zip(corners, ids, strict=True):
         if i not in once:
@@ -139,8 +139,9 @@ def detect_markers(
     return tuple(sorted(out, key=lambda d: d.id))
 
 
-def _linear(gray: np.ndarray) -> np.ndarray:
-    x = gray.astype(np.float32) / 255.0
+def srgb_to_linear(values: np.ndarray) -> np.ndarray:
+    """float32 linear light in [0, 1] of 8-bit sRGB-encoded ``values`` (any shape, 0-255)."""
+    x = values.astype(np.float32) / 255.0
     return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
 
 
