@@ -55,6 +55,11 @@ class BallConfig:
         min_fill: least share of its enclosing circle a blob fills (a disc 1.0; a leaf across
             half of it still about 0.5).
         profile_step_px: sample spacing along the radial edge profiles, pixels.
+        level_in_px, level_out_px: each profile's own inside and outside levels are read this
+            far inside and outside its first edge, pixels (the edge located again at their
+            midpoint, within ``level_in_px`` of the first).
+        min_edge_points: least outline points for a blob to count as a candidate.
+        max_candidates: candidates per keyframe (roundest first) :func:`locate_ball` pairs up.
         min_contrast: a profile counts when its outside lies below the ball's inside level by at
             least this share of the inside level's contrast.
         min_views: keyframes the ball must be found in.
@@ -81,6 +86,10 @@ class BallConfig:
     min_fill: float = 0.45
     profile_step_px: float = 0.25
     min_contrast: float = 0.4
+    level_in_px: float = 1.5
+    level_out_px: float = 2.0
+    min_edge_points: int = 8
+    max_candidates: int = 4
     min_views: int = 3
     match_px: float = 3.0
     match_size: float = 0.3
@@ -90,7 +99,7 @@ class BallConfig:
     def __post_init__(self) -> None:
         d = self.diameter_m
         if d is not None and not (math.isfinite(d) and 0.01 <= d <= 1.0):
-            raise InputError(f"ball diameter must be within 10-1000 mm, got {d} m")
+            raise InputError(f"ball diameter must be within 10-1000 mm, got {d * 1000:g} mm")
         if self.color not in BALL_HUES_DEG:
             raise InputError(
                 f"unknown ball colour {self.color!r}; use one of {', '.join(BALL_HUES_DEG)}"
@@ -99,6 +108,10 @@ class BallConfig:
             raise InputError(f"the ball needs at least 2 keyframes, got {self.min_views}")
         if not 0 < self.hue_tolerance_deg < 90 or not 0 < self.min_fill <= 1:
             raise InputError("ball hue_tolerance_deg must be in (0, 90), min_fill in (0, 1]")
+        if not (self.level_in_px > 0 and self.level_out_px > 0) or self.max_candidates < 1:
+            raise InputError("ball level_in_px, level_out_px must be > 0, max_candidates >= 1")
+        if self.min_edge_points < 3:
+            raise InputError(f"ball min_edge_points must be >= 3, got {self.min_edge_points}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -192,13 +205,9 @@ def detect_ball(image: np.ndarray, cfg: BallConfig = BallConfig()) -> tuple[Ball
             contrast = _contrast(img, BALL_HUES_DEG[cfg.color], cfg.linear)
         c = np.array([cx, cy], float)
         edge = _edge_points(contrast, blob, c, r, cfg)
-        if len(edge) >= 8:
+        if len(edge) >= cfg.min_edge_points:
             out.append(BallDetection(c, r, edge, float(fill)))
     return tuple(sorted(out, key=lambda d: -d.fill))
-
-
-_LEVEL_IN_PX = 1.5  # a profile's inside level this far inside its first edge, pixels
-_LEVEL_OUT_PX = 2.0  # its outside level this far outside
 
 
 def _crossing(prof: np.ndarray, s: np.ndarray, mid: np.ndarray, ok: np.ndarray):
@@ -245,10 +254,10 @@ def _edge_points(contrast, blob, c, r, cfg: BallConfig) -> np.ndarray:
     rad, ok = _crossing(prof, s, outside + 0.5 * span, ok)
     # Again with each profile's own inside and outside levels next to its edge (the ball's
     # shading falls towards its limb; the background differs all round).
-    ins = _sample(prof, s, rad - _LEVEL_IN_PX)
-    outs = _sample(prof, s, rad + _LEVEL_OUT_PX)
+    ins = _sample(prof, s, rad - cfg.level_in_px)
+    outs = _sample(prof, s, rad + cfg.level_out_px)
     ok &= ins - outs > cfg.min_contrast * max(abs(inside), 1e-6)
-    near = np.abs(s[None, :] - rad[:, None]) <= _LEVEL_IN_PX
+    near = np.abs(s[None, :] - rad[:, None]) <= cfg.level_in_px
     masked = np.where(near, prof, np.inf)  # outside the window: never below the midpoint
     rad2, ok2 = _crossing(masked, s, 0.5 * (ins + outs), ok)
     ok &= ok2
@@ -297,7 +306,11 @@ def locate_ball(
     """Per registered image its detection of the one ball the most keyframes agree on (a
     triangulation from every pair of candidates in two images, the largest agreeing set); empty
     when fewer than ``cfg.min_views`` keyframes agree."""
-    cands = {n: ds[:4] for n, ds in detections.items() if n in rec.cam_from_world and ds}
+    cands = {
+        n: ds[: cfg.max_candidates]
+        for n, ds in detections.items()
+        if n in rec.cam_from_world and ds
+    }
     flat = [(n, k) for n, ds in cands.items() for k in range(len(ds))]
     best: dict[str, int] = {}
     for i, a in enumerate(flat):
@@ -338,7 +351,7 @@ def fit_ball(
         for n in names
     ]
     fit = fit_outline_sphere(obs, _SPHERE_FIT)
-    spread = _view_spread(obs, [fit.views_used], fit.center, k)
+    spread = _view_spread(obs, fit.views_used, fit.center, k)
     d_fit = fit.diameter_std / k
     diameter = fit.diameter / k
     depth = [(o.cam_from_world[:, :3] @ fit.center + o.cam_from_world[:, 3])[2] for o in obs]
@@ -372,7 +385,7 @@ def _view_spread(obs, used, center, k) -> float:
     the fitted centre give it a radius (median of ``|c - e| sin(angle)``); their spread over
     sqrt(views), model units."""
     radii = []
-    for i in used[0]:
+    for i in used:
         o = obs[i]
         R, t = o.cam_from_world[:, :3], o.cam_from_world[:, 3]
         eye = -R.T @ t
