@@ -11,9 +11,10 @@ bundle adjustment (:func:`calibrate_from_markers`):
 2. each detection's pose (``solvePnP``, IPPE for squares), the markers placed in the frame of the
    most-seen marker and the keyframes in it through the keyframe-marker graph (each keyframe's
    pose the candidate that reprojects all its markers best);
-3. least squares (Levenberg-Marquardt; detections far off set aside and solved again) over the focal length, every keyframe's pose and every other marker's
-   pose on all corners' reprojection errors: the markers' rigidity across keyframes fixes the
-   focal as the scene's points do in SfM.
+3. least squares (Levenberg-Marquardt; detections far off set aside and solved again) over the
+   focal length, every keyframe's pose and every other marker's pose on all corners'
+   reprojection errors: the markers' rigidity across keyframes fixes the focal as the scene's
+   points do in SfM.
 
 The focal's standard uncertainty is the Gauss-Newton one at the solution (residual RMS as the
 corner noise). The result is the SfM's starting camera (:mod:`pomona.pipelines.video`).
@@ -179,17 +180,6 @@ def _frame_error(world_from_cam, ds, markers, K) -> float:
     return float(np.mean(errs))
 
 
-def _rotations(v: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) rotation matrices of (N, 3) rotation vectors (Rodrigues)."""
-    th = np.linalg.norm(v, axis=1)
-    k = v / np.where(th > 1e-12, th, 1.0)[:, None]
-    K = np.zeros((len(v), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
-    return np.eye(3) + s * K + (1 - c) * (K @ K)
-
-
 def _to_vec(T: np.ndarray) -> np.ndarray:
     return np.concatenate([cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3]])
 
@@ -244,6 +234,7 @@ def _bundle(dets, ref, markers, cams, f1, pp):
     """Least squares over (log focal, each keyframe's cam_from_world, each marker's
     world_from_marker but the reference's) on the corners' reprojection errors."""
     from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
 
     cams = {n: T for n, T in cams.items() if any(n == m for m, _ in dets)}
     markers = {i: T for i, T in markers.items() if i == ref or any(d.id == i for _, d in dets)}
@@ -265,7 +256,8 @@ def _bundle(dets, ref, markers, cams, f1, pp):
         f = math.exp(x[0])
         cams_v = x[1 : 1 + 6 * n_cam].reshape(-1, 6)
         mks_v = np.concatenate([x[1 + 6 * n_cam :].reshape(-1, 6), np.zeros((1, 6))])
-        Rc, Rm = _rotations(cams_v[cam_k, :3]), _rotations(mks_v[mk_k, :3])
+        Rc = Rotation.from_rotvec(cams_v[cam_k, :3]).as_matrix()
+        Rm = Rotation.from_rotvec(mks_v[mk_k, :3]).as_matrix()
         Xw = np.einsum("dij,kj->dki", Rm, _SQUARE) + mks_v[mk_k, None, 3:]
         Xc = np.einsum("dij,dkj->dki", Rc, Xw) + cams_v[cam_k, None, 3:]
         uv = f * Xc[..., :2] / Xc[..., 2:3] + np.asarray(pp)
