@@ -151,3 +151,21 @@ def test_field_sizing_reads_a_tilted_flat_fruit_near_its_equator():
     expect = 2 * a - cfg.minor_weight * 2 * (a - c)
     assert abs(got - expect) < 0.0012
     assert abs(got - 2 * a) < 0.003
+
+
+@pytest.mark.parametrize(
+    "kind, options, match",
+    [
+        ("silhouette", {"snap_search_px": -1.0}, "snap_search_px"),
+        ("silhouette", {"rim_tol_px": float("nan")}, "rim_tol_px"),
+        ("silhouette", {"rim_min_free_fraction": 1.5}, "rim_min_free_fraction"),
+        ("sizing", {"minor_weight": -0.1}, "minor_weight"),
+    ],
+)
+def test_bad_field_options_are_refused(kind, options, match):
+    from pomona.errors import InputError
+    from pomona.rgbd.cone import SilhouetteConfig
+    from pomona.rgbd.sizing_config import SizingConfig
+
+    with pytest.raises(InputError, match=match):
+        (SilhouetteConfig if kind == "silhouette" else SizingConfig)(**options)

@@ -113,6 +113,16 @@ class SilhouetteConfig:
             object.__setattr__(self, "stem_up", tuple(float(v) for v in self.stem_up))
         object.__setattr__(self, "aspect_prior", tuple(float(v) for v in self.aspect_prior))
         object.__setattr__(self, "probe_px", tuple(int(v) for v in self.probe_px))
+        if not (self.snap_search_px >= 0 and self.snap_margin_px >= 0 and self.rim_tol_px >= 0):
+            raise InputError(
+                "silhouette: snap_search_px, snap_margin_px and rim_tol_px must be >= 0, got "
+                f"{self.snap_search_px}, {self.snap_margin_px}, {self.rim_tol_px}"
+            )
+        if not 0 <= self.rim_min_free_fraction <= 1:
+            raise InputError(
+                f"silhouette: rim_min_free_fraction must be in [0, 1], got "
+                f"{self.rim_min_free_fraction}"
+            )
 
 
 _DEFAULT = SilhouetteConfig()

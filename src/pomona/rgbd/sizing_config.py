@@ -140,6 +140,10 @@ class SizingConfig:
     trim: MaskTrim = field(default_factory=MaskTrim)
     silhouette: SilhouetteConfig = field(default_factory=SilhouetteConfig)
 
+    def __post_init__(self) -> None:
+        if not 0 <= self.minor_weight <= 1:
+            raise InputError(f"sizing: minor_weight must be in [0, 1], got {self.minor_weight}")
+
     @cached_property
     def sphere(self) -> SphereModel:
         """The fruit's sphere model these options fit with (size prior, inlier distance, the
@@ -171,9 +175,9 @@ def field_sizing(base: SizingConfig | None = None) -> SizingConfig:
     the diameter read as the outline's largest width (``largest_width``, ``minor_weight``: an
     oblate fruit at any orientation) and a sphere's radius on field depth trusted less
     (``sphere_radius_rmse``), and a mask edge left off the limb by less after the search
-    (``mask_edge_px``, what is stated). The defaults keep to masks that follow the colour edge of fruit
-    hanging stem up, as the ideal benchmark's segmenters give them: there the two-sided search
-    and the largest width each cost (benchmarks/DECISIONS.md)."""
+    (``mask_edge_px``, what is stated). The defaults keep to masks that follow the colour edge
+    of fruit hanging stem up, as the ideal benchmark's segmenters give them: there the two-sided
+    search and the largest width each cost (benchmarks/DECISIONS.md)."""
     cfg = base or SizingConfig()
     sil = replace(cfg.silhouette, **FIELD_SILHOUETTE)
     return replace(cfg, silhouette=sil, **FIELD_SIZING)
