@@ -191,6 +191,23 @@ def test_bad_model_files_are_clear_errors(trained, tmp_path):
     torch.save({"format": "pomona-maskrcnn", "config": {}}, maskrcnn)
     with pytest.raises(InputError, match="Mask R-CNN checkpoint, not a PointNet"):
         open_model(maskrcnn)
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper
+
+    from pomona.segment2d.maskrcnn_onnx import ONNX_FORMAT as MASKRCNN_FORMAT
+
+    graph = helper.make_graph(
+        [helper.make_node("Identity", ["x"], ["y"])],
+        "g",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])],
+    )
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    proto.ir_version = 8
+    helper.set_model_props(proto, {"pomona.format": MASKRCNN_FORMAT})
+    onnx.save(proto, str(tmp_path / "maskrcnn.onnx"))
+    with pytest.raises(InputError, match="a Mask R-CNN export, not a PointNet"):
+        open_model(tmp_path / "maskrcnn.onnx")
     with pytest.raises(InputError, match=r"\.onnx or \.pt"):
         (tmp_path / "m.bin").write_bytes(b"x")
         open_model(tmp_path / "m.bin")

@@ -132,7 +132,9 @@ def _onnx_model(path: Path, threads: int | None) -> PointNetModel:
     meta = read_metadata(session)
     kind = meta.get("format")
     if kind != ONNX_FORMAT:
-        what = "a Mask R-CNN export" if kind == "pomona-maskrcnn-onnx" else "no pomona PointNet"
+        from pomona.segment2d.maskrcnn_onnx import ONNX_FORMAT as MASKRCNN_FORMAT
+
+        what = "a Mask R-CNN export" if kind == MASKRCNN_FORMAT else "no pomona PointNet"
         raise InputError(f"{path} is {what}, not a PointNet export (`pomona export M/pointnet.pt`)")
     cfg = PointNetConfig.from_dict(json.loads(meta["config"]))
     declared = session.get_inputs()[0].shape
