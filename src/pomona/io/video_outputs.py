@@ -3,8 +3,9 @@
 Layout of ``OUT``::
 
     fruits.json, fruits.csv   one record per fruit (:mod:`pomona.io.records`), world frame
-    cameras.json              {"intrinsics" (with "source"), "units", "frames": [{"image", "R", "t"}]}:
-                              x_cam = R @ x_world + t, metres (model units without a scale)
+    cameras.json              {"intrinsics" (with its "source"), "units",
+                              "frames": [{"image", "R", "t"}]}: x_cam = R @ x_world + t,
+                              metres (model units without a scale)
     scale.json                how the metric scale was found (:class:`ScaleResult.to_json`)
     clouds/sparse.ply         the SfM points, world frame
     clouds/fruits.ply         each fruit's fitted sphere as a mesh, world frame
