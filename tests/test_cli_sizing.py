@@ -54,3 +54,8 @@ def test_field_profile_on_a_field_frame(tmp_path: Path, capsys):
     metrics = json.loads((out / "evaluation.json").read_text())["overall"]
     assert metrics["recall"] >= 0.85 and metrics["precision"] >= 0.95
     assert metrics["radius_rmse_mm"] <= 1.6
+
+
+def test_bad_mask_edge_is_a_clear_error():
+    with pytest.raises(InputError, match="--mask-edge-px needs 0 <= PX <= 20, got -1"):
+        _config("--sizing", "field", "--mask-edge-px", "-1")

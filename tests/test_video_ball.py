@@ -177,6 +177,31 @@ def test_ball_config_errors():
         detect_ball(np.zeros((10, 10, 3), np.float32))
 
 
+@pytest.mark.parametrize(
+    "flags, match",
+    [
+        (["--ball-mm", "-5"], "--ball-mm must be positive"),
+        (["--ball-mm", "0"], "--ball-mm must be positive"),
+        (["--ball-mm", "2000"], "within 10-1000 mm, got 2000 mm"),
+        (["--ball-mm", "60", "--ball-color", "pink"], "unknown ball colour 'pink'"),
+    ],
+)
+def test_video_ball_flags_are_clear_errors(flags, match):
+    from pomona.cli.main import build_parser
+    from pomona.cli.video import config_from_args
+
+    args = build_parser().parse_args(["video", "v.mp4", "--out", "o", *flags])
+    with pytest.raises(InputError, match=match):
+        config_from_args(args)
+
+
+def test_synth_video_ball_flag_is_a_clear_error(tmp_path, capsys):
+    from pomona.cli.main import main
+
+    assert main(["synth", "video", "--out", str(tmp_path / "v"), "--ball-mm", "0"]) == 2
+    assert "ball_diameter_m must be within" in capsys.readouterr().err
+
+
 def test_synth_video_places_the_ball(tmp_path):
     """``synth video --ball-mm``: the ball in truth.json, drawn where it projects, no fruit id
     under it, and no marker boards with ``n_markers=0``."""
