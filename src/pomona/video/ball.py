@@ -462,18 +462,6 @@ def ball_scale(
     return result, fit
 
 
-def detect_in_keyframes(
-    rec: Reconstruction, image_of: Mapping[str, np.ndarray | object], cfg: BallConfig
-) -> dict[str, tuple[BallDetection, ...]]:
-    """Ball candidates per registered image (``image_of``: name -> RGB image, or a callable
-    returning it)."""
-    out = {}
-    for n, img in image_of.items():
-        if n in rec.cam_from_world:
-            out[n] = detect_ball(img() if callable(img) else img, cfg)
-    return out
-
-
 # --- the ball is no fruit ----------------------------------------------------------------------
 def without_ball(
     instances: Mapping[str, tuple[Instance, ...]],
@@ -540,7 +528,6 @@ __all__ = [
     "ball_discs",
     "ball_scale",
     "detect_ball",
-    "detect_in_keyframes",
     "fit_ball",
     "instances_without_ball",
     "locate_ball",

@@ -184,13 +184,6 @@ def _to_vec(T: np.ndarray) -> np.ndarray:
     return np.concatenate([cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3]])
 
 
-def _to_mat(v: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(np.asarray(v[:3], float))[0]
-    T[:3, 3] = v[3:6]
-    return T
-
-
 def calibrate_from_markers(
     detections: Mapping[str, tuple[MarkerDetection, ...]],
     size: tuple[int, int],
