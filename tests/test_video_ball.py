@@ -2,6 +2,7 @@
 scale it gives, on rendered views (a ball drawn into a synthetic tree) with known poses."""
 
 import functools
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -144,6 +145,8 @@ def test_markers_and_ball_combined_and_disagreeing():
     assert set(same.to_json()["components"]) == {"markers", "ball"}
     apart = combine_scales(_marker_result(0.52, 0.002), ball)
     assert "disagree" in apart.warning and "std apart" in apart.warning
+    no_std = combine_scales(_marker_result(0.52, 0.002), replace(ball, std=float("nan")))
+    assert no_std.metres_per_unit == 0.52 and "no uncertainty" in no_std.warning
     alone = combine_scales(_marker_result(0.52, 0.002), ScaleResult("none"))
     assert alone.source == "markers" and alone.metres_per_unit == 0.52
 

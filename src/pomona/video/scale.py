@@ -518,6 +518,10 @@ def combine_scales(markers: ScaleResult, ball: ScaleResult, agree_k: float = 3.0
     if not (em is not None and math.isfinite(em) and em > 0):
         note = "the markers' scale has no uncertainty (one length): the ball's alone is used"
         return replace(ball, components=comps, warning=note)
+    if not (eb is not None and math.isfinite(eb) and eb > 0):
+        note = "the reference ball's scale has no uncertainty: the markers' alone is used"
+        log.warning("%s", note)
+        return replace(markers, components=comps, ball=ball.ball, warning=note)
     wm, wb = 1.0 / em**2, 1.0 / eb**2
     scale = (wm * sm + wb * sb) / (wm + wb)
     std = 1.0 / math.sqrt(wm + wb)
