@@ -316,3 +316,11 @@ def test_focal_from_too_few_markers_is_refused(views):
     few = dict(list(views["detections"].items())[:2])
     with pytest.raises(FitError, match="keyframe"):
         calibrate_from_markers(few, (640, 360))
+
+
+def test_bad_calibration_settings_are_refused():
+    from pomona.errors import InputError
+    from pomona.video.calibrate import MarkerCalibrationConfig
+
+    with pytest.raises(InputError, match="focal_guess"):
+        MarkerCalibrationConfig(focal_guess=20.0)

@@ -57,6 +57,10 @@ class MarkerCalibrationConfig:
         max_relative_std: nor one whose focal's relative standard uncertainty exceeds this.
         refine_in_sfm: let the SfM's bundle adjustment refine the focal length (and a radial
             distortion) from the markers' value; False: the SfM keeps it fixed (a pinhole).
+        focal_guess: the first focal length's starting value (step 1), times the image's longer
+            side (0.9: a phone's main camera, about 60 degrees across).
+        focal_range: (min, max) first focal length believed, times the longer side; outside it
+            the bundle starts from ``focal_guess`` instead.
     """
 
     min_keyframes: int = 4
@@ -66,12 +70,20 @@ class MarkerCalibrationConfig:
     max_rms_px: float = 1.5
     max_relative_std: float = 0.03
     refine_in_sfm: bool = False
+    focal_guess: float = 0.9
+    focal_range: tuple[float, float] = (0.2, 10.0)
 
     def __post_init__(self) -> None:
         if self.min_keyframes < 2 or self.min_detections < 3:
             raise InputError("marker calibration needs min_keyframes >= 2, min_detections >= 3")
         if not (self.loss_px > 0 and self.max_rms_px > 0 and self.max_relative_std > 0):
             raise InputError("marker calibration: loss_px, max_rms_px, max_relative_std > 0")
+        lo, hi = self.focal_range
+        if not 0 < lo < self.focal_guess < hi:
+            raise InputError(
+                "marker calibration needs 0 < focal_range[0] < focal_guess < focal_range[1], "
+                f"got {self.focal_guess} and {self.focal_range}"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -206,9 +218,11 @@ def calibrate_from_markers(
             "detections needed"
         )
     w, h = size
-    f1 = _first_focal(dets, size, 0.9 * max(w, h))
-    if not (0.2 * max(w, h) < f1 < 10 * max(w, h)):
-        f1 = 0.9 * max(w, h)
+    side = max(w, h)
+    f1 = _first_focal(dets, size, config.focal_guess * side)
+    lo, hi = config.focal_range
+    if not (lo * side < f1 < hi * side):
+        f1 = config.focal_guess * side
     cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
     K1 = np.array([[f1, 0, cx], [0, f1, cy], [0, 0, 1]])
     ref, markers, cams = _initial_graph(dets, K1)
