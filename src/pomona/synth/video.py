@@ -29,9 +29,9 @@ fractions, the pose) is that of the mid-exposure render.
 
 Fruits: the scene generator's clusters of touching fruits (``contact_pairs``), about
 ``plain_share`` of them with a plain, untextured skin (:func:`pomona.synth.texture.
-plain_fruit_albedo`); ArUco ``DICT_4X4_50`` boards of ``marker_size_m`` stand in front of the canopy;
-with ``ball_diameter_m`` a matte reference ball (:mod:`pomona.synth.ball`) hangs in front of them
-(it is no fruit: the instance maps and the fruits' truth leave it out).
+plain_fruit_albedo`); ArUco ``DICT_4X4_50`` boards of ``marker_size_m`` stand in front of the
+canopy; with ``ball_diameter_m`` a matte reference ball (:mod:`pomona.synth.ball`) hangs in front
+of them (it is no fruit: the instance maps and the fruits' truth leave it out).
 
 Layout written by :func:`write_video_dataset` (``DIR``)::
 
