@@ -38,6 +38,7 @@ from pomona.video.associate import (
     View,
     associate,
     outline_observations,
+    outline_parts,
 )
 from pomona.video.ball import BallConfig, ball_scale, detect_ball, instances_without_ball
 from pomona.video.calibrate import MarkerCalibrationConfig, camera_from_markers
@@ -550,11 +551,15 @@ def measure_tracks(
     cfg: VideoConfig,
     metric: bool,
     progress: Progress | None = None,
+    fits: dict | None = None,
 ) -> tuple[list[FruitRecord], list[FruitTrack], int]:
     """One record per track seen in ``cfg.min_views`` keyframes or more, sized from its
     outlines (and its dense points) within ``cfg.max_relative_std``. Returns the records, their
     tracks and how many of the tracks were not sized (too few views, a failed fit, too
-    uncertain, or outside the diameter range). Without a metric scale (``metric`` False) sizes are in model units and no size range
+    uncertain, or outside the diameter range). ``fits``: sizes found already, by what each
+    depends on (:func:`pomona.video.associate.outline_parts`; kept by the caller across
+    passes: a track whose instances and occluders are the same objects is not fitted again).
+    Without a metric scale (``metric`` False) sizes are in model units and no size range
     applies."""
     records, kept, unsized = [], [], 0
     lo, hi = (v / 1000 for v in cfg.diameter_range_mm) if metric else (0.0, np.inf)
@@ -563,7 +568,16 @@ def measure_tracks(
     multi = [t for t in multi if t.n_views >= cfg.min_views]
     outline, edge_px = outline_config(cfg), _edge_px(cfg)
     for k, t in enumerate(multi):
-        found = _fit_sized(t, views, tracks, cloud, cfg, outline, edge_px, (lo, hi))
+        key, parts = None, None
+        if fits is not None:
+            parts = outline_parts(t, views, tracks)
+            key = (t.members, tuple((v, *map(id, own), -1, *map(id, occ)) for v, own, occ in parts))
+        if key is not None and key in fits:
+            found = fits[key][0]
+        else:
+            found = _fit_sized(t, views, tracks, cloud, cfg, outline, edge_px, (lo, hi))
+            if key is not None:
+                fits[key] = (found, parts)  # the parts kept alive: their ids stay theirs
         _tick(progress, "fruits", k + 1, len(multi))
         if found is None:
             unsized += 1
@@ -622,10 +636,11 @@ def find_fruits(world, views, files, cloud, cfg: VideoConfig, metric: bool, prog
     if cfg.circle_split is not None and cfg.masks_dir is None:
         views, n_split = split_by_circles(views, cfg.circle_split, cfg.seed)
         log.info("%d instance(s) cut into one per fruit rim", n_split)
+    fits: dict = {}
     for k in range(rounds + 1):
         obs = point_observations(world, files, views)
         tracks = associate(views, associate_config(cfg), world.points, obs)
-        records, kept, n_out = measure_tracks(views, tracks, cloud, cfg, metric, progress)
+        records, kept, n_out = measure_tracks(views, tracks, cloud, cfg, metric, progress, fits)
         records, kept, n_dup = drop_duplicates(records, kept, cfg.duplicate_frac)
         if k == rounds or not records:
             break

@@ -53,6 +53,7 @@ __all__ = [
     "View",
     "associate",
     "outline_observations",
+    "outline_parts",
     "projected_disc",
 ]
 
@@ -642,6 +643,30 @@ def _fragment_host(views, d: _Disc, tracks, geo, cfg: AssociateConfig) -> int | 
     return None
 
 
+def outline_parts(
+    track: FruitTrack, views: Sequence[View], tracks: Sequence[FruitTrack] = ()
+) -> list[tuple[int, tuple, tuple]]:
+    """Per member of ``track``: its view, its instances (the member and its fragments there) and
+    the instances of the other ``tracks`` in that view whose centres lie nearer the camera (its
+    occluders): all that :func:`outline_observations` makes its masks of."""
+    out = []
+    for vi, k in track.members:
+        view = views[vi]
+        R, t = view.cam_from_world[:, :3], view.cam_from_world[:, 3]
+        depth = (R @ track.center + t)[2]
+        frags = [view.instances[fk] for fv, fk in track.fragments if fv == vi]
+        own = (view.instances[k], *frags)
+        occ = tuple(
+            view.instances[ok]
+            for other in tracks
+            if other is not track and (R @ other.center + t)[2] < depth
+            for ov, ok in other.members + other.fragments
+            if ov == vi
+        )
+        out.append((vi, own, occ))
+    return out
+
+
 def outline_observations(
     track: FruitTrack, views: Sequence[View], tracks: Sequence[FruitTrack] = ()
 ) -> list[OutlineObservation]:
@@ -649,21 +674,14 @@ def outline_observations(
     (with its fragments), and as occluders the members of the other ``tracks`` in that view whose
     centres lie nearer the camera."""
     out = []
-    for vi, k in track.members:
+    for vi, own, occluders in outline_parts(track, views, tracks):
         view = views[vi]
-        R, t = view.cam_from_world[:, :3], view.cam_from_world[:, 3]
-        depth = (R @ track.center + t)[2]
-        mask = view.instances[k].mask.copy()
-        for fv, fk in track.fragments:
-            if fv == vi:
-                mask |= view.instances[fk].mask
+        mask = own[0].mask.copy()
+        for inst in own[1:]:
+            mask |= inst.mask
         occ = np.zeros_like(mask)
-        for other in tracks:
-            if other is track or (R @ other.center + t)[2] >= depth:
-                continue
-            for ov, ok in other.members + other.fragments:
-                if ov == vi:
-                    occ |= view.instances[ok].mask
+        for inst in occluders:
+            occ |= inst.mask
         out.append(
             OutlineObservation(view.cam_from_world, view.intrinsics, mask=mask, occluder=occ)
         )
