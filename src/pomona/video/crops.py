@@ -14,7 +14,7 @@ from functools import cached_property
 
 import numpy as np
 
-from pomona.errors import InputError
+from pomona.segment2d import Instance
 
 __all__ = ["CropInstance"]
 
@@ -41,13 +41,10 @@ class CropInstance:
     @classmethod
     def from_mask(cls, mask: np.ndarray, score: float, label: str = "fruit") -> CropInstance:
         """The instance of ``mask`` ((H, W) bool, not empty), cropped to its tight box."""
-        mask = np.asarray(mask, dtype=bool)
-        rows = np.flatnonzero(mask.any(axis=1))
-        if rows.size == 0:
-            raise InputError("CropInstance.from_mask: the mask is empty")
-        cols = np.flatnonzero(mask.any(axis=0))
-        crop = mask[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1].copy()
-        return cls(crop, (int(rows[0]), int(cols[0])), mask.shape, float(score), label)
+        inst = Instance.from_mask(mask, score, label)  # the box; an empty mask raises
+        x0, y0, x1, y1 = (int(v) for v in inst.box_xyxy)
+        crop = inst.mask[y0:y1, x0:x1].copy()
+        return cls(crop, (y0, x0), inst.mask.shape, float(inst.score), label)
 
     @property
     def mask(self) -> np.ndarray:
