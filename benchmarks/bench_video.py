@@ -11,7 +11,8 @@ road's settings were looked at on) and ``heldout`` (101, 102: made apart, run on
 Each video is rendered once into ``--work`` (reused by later runs).
 
 Rows per video, all on the same keyframes' poses from pycolmap (the camera's intrinsics given,
-as a phone's EXIF would; ``self-cal`` rows let SfM calibrate the camera itself):
+as a phone's EXIF would; ``self-cal`` rows let SfM calibrate the camera itself, the markers'
+focal length off: ``bench_video_scale.py`` compares the two):
 
 * ``road``: ``pomona video`` as a user runs it: Apple3D's keyframe rule, the colour (L*a*b*
   K-means) segmenter, marker scale, association, each fruit's size from its outlines;
@@ -187,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
                 "road": (base, intr),
                 "road, true masks": (replace(base, masks_dir=str(video / "instances")), intr),
                 "road, true masks, self-cal": (
-                    replace(base, masks_dir=str(video / "instances")),
+                    replace(base, masks_dir=str(video / "instances"), calibration=None),
                     None,
                 ),
                 "every 4th frame, true masks": (
