@@ -63,8 +63,17 @@ from pomona.video.undistort import Undistort, undistorter
 SETS = {"validation": (1, 2), "heldout": (101, 102)}
 
 
-def make_video(work: Path, seed: int, seconds: float, resolution: tuple[int, int]) -> Path:
-    d = work / f"video_{seed}_{seconds:g}s_{resolution[0]}x{resolution[1]}_red-bicolor"
+def make_video(
+    work: Path,
+    seed: int,
+    seconds: float,
+    resolution: tuple[int, int],
+    ball_mm: float | None = None,
+) -> Path:
+    """The generated video of ``seed`` in ``work`` (rendered once, then reused); with
+    ``ball_mm`` a reference ball of that diameter in the canopy."""
+    tag = "red-bicolor" if ball_mm is None else f"ball{ball_mm:g}"
+    d = work / f"video_{seed}_{seconds:g}s_{resolution[0]}x{resolution[1]}_{tag}"
     if not (d / "truth.json").exists():
         spec = VideoSpec(
             seconds=seconds,
@@ -72,6 +81,7 @@ def make_video(work: Path, seed: int, seconds: float, resolution: tuple[int, int
             seed=seed,
             resolution=resolution,
             cultivars=("red", "bicolor"),
+            ball_diameter_m=None if ball_mm is None else ball_mm / 1000,
         )
         write_video_dataset(d, spec)
     return d

@@ -32,30 +32,15 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_video import make_video  # the same videos, rendered once into --work
 from pomona.eval.video import evaluate_video, read_video_run, read_video_truth, umeyama
 from pomona.io.video_outputs import write_video_outputs
 from pomona.pipelines.video import VideoConfig, choose_keyframes, find_scale, run_video
-from pomona.synth.video import VideoSpec, write_video_dataset
 from pomona.video.ball import BallConfig
 from pomona.video.calibrate import MarkerCalibrationConfig
 from pomona.video.frames import open_frames
 from pomona.video.scale import ScaleConfig
 from pomona.video.sfm import load_reconstruction
-
-
-def make_video(work: Path, seed: int, seconds: float, res: tuple[int, int], ball_mm: float):
-    d = work / f"video_{seed}_{seconds:g}s_{res[0]}x{res[1]}_ball{ball_mm:g}"
-    if not (d / "truth.json").exists():
-        spec = VideoSpec(
-            seconds=seconds,
-            fps=30,
-            seed=seed,
-            resolution=res,
-            cultivars=("red", "bicolor"),
-            ball_diameter_m=ball_mm / 1000,
-        )
-        write_video_dataset(d, spec)
-    return d
 
 
 def true_metres_per_unit(rec, truth: dict) -> float:
