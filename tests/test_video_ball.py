@@ -151,6 +151,23 @@ def test_markers_and_ball_combined_and_disagreeing():
     assert alone.source == "markers" and alone.metres_per_unit == 0.52
 
 
+def test_markers_asked_for_but_not_found_are_said_beside_the_balls_scale(tmp_path):
+    """Markers of a given side that no keyframe shows: the ball's scale, and a warning that
+    names the markers' failure (without the "model units" line, which would be false); markers
+    not asked for: the ball's scale and no warning."""
+    from pomona.video.scale import marker_scale
+
+    ball = ScaleResult("ball", 0.5, 0.001, 0.002, world_from_model=np.eye(4) * 0.5)
+    rec = _rec({}, phone_intrinsics(640, 360))
+    failed = marker_scale(rec, {}, ScaleConfig(marker_side_m=0.1))
+    assert failed.metres_per_unit is None and "model units" in failed.warning
+    res = combine_scales(failed, ball)
+    assert res.source == "ball" and res.metres_per_unit == 0.5
+    assert "the markers gave no scale" in res.warning and "model units" not in res.warning
+    quiet = combine_scales(marker_scale(rec, {}, ScaleConfig(marker_side_m=None)), ball)
+    assert quiet.source == "ball" and quiet.warning is None
+
+
 @pytest.mark.slow
 def test_the_ball_is_no_fruit(views):
     """A segmenter's instance on the ball is set aside; a fruit's is kept."""

@@ -323,9 +323,13 @@ def _finite(v: float | None) -> float | None:
     return float(v) if v is not None and math.isfinite(v) else None
 
 
+_MODEL_UNITS = "; results are in model units, not metres"
+_NOT_ASKED = "no marker size given"
+
+
 def _no_scale(why: str, level: int = logging.WARNING) -> ScaleResult:
     log.log(level, "no metric scale from markers: %s", why)
-    return ScaleResult(source="none", warning=f"{why}; results are in model units, not metres")
+    return ScaleResult(source="none", warning=why + _MODEL_UNITS)
 
 
 def marker_scale(
@@ -346,7 +350,7 @@ def marker_scale(
         side was given or no marker could be triangulated.
     """
     if config.marker_side_m is None:  # not asked for: a ball may give the scale
-        return _no_scale("no marker size given", logging.INFO)
+        return _no_scale(_NOT_ASKED, logging.INFO)
     corners = _triangulate_markers(rec, detections, config)
     lengths = {i: _marker_lengths(c) for i, c in corners.items()}
     lengths = {i: v for i, v in lengths.items() if v.size}
@@ -504,7 +508,8 @@ def combine_scales(markers: ScaleResult, ball: ScaleResult, agree_k: float = 3.0
     """One scale from the markers' and the reference ball's: the one found alone, or both
     weighted by inverse variance (``source="markers+ball"``, the world frame the markers'),
     with a warning when they differ by more than ``agree_k`` times their combined standard
-    uncertainty. Neither: the markers' ``source="none"`` result, both reasons said."""
+    uncertainty. The ball's alone where markers were asked for but gave none: a warning says
+    why. Neither: the markers' ``source="none"`` result, both reasons said."""
     m_ok, b_ok = markers.metres_per_unit is not None, ball.metres_per_unit is not None
     if not b_ok:
         if ball.warning is None:  # no ball asked for
@@ -512,7 +517,12 @@ def combine_scales(markers: ScaleResult, ball: ScaleResult, agree_k: float = 3.0
         joined = "; ".join(w for w in (ball.warning, markers.warning) if w)
         return replace(markers, ball=ball.ball, warning=joined)
     if not m_ok:
-        return ball
+        why = (markers.warning or _NOT_ASKED).removesuffix(_MODEL_UNITS)
+        if why == _NOT_ASKED:
+            return ball
+        note = f"the markers gave no scale ({why}): the reference ball's alone is used"
+        log.warning("%s", note)
+        return replace(ball, warning="; ".join(w for w in (note, ball.warning) if w))
     (sm, em), (sb, eb) = (markers.metres_per_unit, markers.std), (ball.metres_per_unit, ball.std)
     comps = {"markers": (sm, em), "ball": (sb, eb)}
     if not (em is not None and math.isfinite(em) and em > 0):
