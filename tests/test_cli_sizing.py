@@ -59,3 +59,13 @@ def test_field_profile_on_a_field_frame(tmp_path: Path, capsys):
 def test_bad_mask_edge_is_a_clear_error():
     with pytest.raises(InputError, match="--mask-edge-px needs 0 <= PX <= 20, got -1"):
         _config("--sizing", "field", "--mask-edge-px", "-1")
+
+
+def test_the_command_lines_offer_the_profiles_the_road_has():
+    from pomona.cli.rgbd import SIZING_CHOICES
+    from pomona.rgbd.sizing_config import SIZING_PROFILES
+
+    assert SIZING_CHOICES == SIZING_PROFILES
+    for cmd in ("rgbd", "batch"):
+        args = build_parser().parse_args([cmd, "x", "--out", "o", "--sizing", "field"])
+        assert args.sizing == "field"

@@ -6,6 +6,8 @@ import argparse
 import logging
 import sys
 
+from pomona.cli.rgbd import SIZING_CHOICES
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -51,7 +53,7 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--sizing",
-        choices=["ideal", "field"],
+        choices=SIZING_CHOICES,
         default="ideal",
         help="RGB-D road: the sizing profile, as pomona rgbd --sizing (ideal, default; field for "
         "a real sensor's frames)",

@@ -12,6 +12,10 @@ from pomona.camera import PRESETS
 if TYPE_CHECKING:
     from pomona.rgbd.sizing_config import SizingConfig
 
+#: ``--sizing``'s choices: :data:`pomona.rgbd.sizing_config.SIZING_PROFILES`, spelled here so
+#: that parsing the command line does not load the road.
+SIZING_CHOICES = ("ideal", "field")
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -102,7 +106,7 @@ def _road_options(p) -> None:
     )
     p.add_argument(
         "--sizing",
-        choices=["ideal", "field"],
+        choices=SIZING_CHOICES,
         default="ideal",
         help="the sizing profile: ideal (default) for masks that follow the fruit's colour edge "
         "and fruit hanging stem up, as on the simulator's renders; field for a real sensor's "
