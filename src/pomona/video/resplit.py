@@ -86,11 +86,12 @@ def split_by_spheres(
             if proj is None:
                 continue
             inst = insts[vi][k]
-            beyond = _beyond(inst.mask, proj[0], proj[1] + cfg.pad_px)
+            mask = inst.mask  # a CropInstance makes its full-frame mask anew at each read
+            beyond = _beyond(mask, proj[0], proj[1] + cfg.pad_px)
             if not beyond.any():
                 continue
             pieces = _pieces(beyond, cfg.min_area_px)
-            kept = inst.mask & ~beyond
+            kept = mask & ~beyond
             if not pieces or kept.sum() < cfg.min_area_px:
                 continue
             insts[vi][k] = CropInstance.from_mask(kept, inst.score, inst.label)
