@@ -527,10 +527,11 @@ def _with_mask_edge(fit, track: FruitTrack, views: list[View], edge_px: float):
     return float(np.hypot(fit.diameter_std, 2 * edge)), np.hypot(fit.center_std, edge)
 
 
-def _fit_sized(t, views, tracks, cloud, cfg: VideoConfig, outline, edge_px, size_range):
+def _fit_sized(t, views, tracks, cloud, cfg: VideoConfig, outline, edge_px, size_range, parts):
     """The track's outline fit with its stated stds, or None when it fails, lies outside
-    ``size_range`` (metres) or is more uncertain than ``cfg.max_relative_std``."""
-    obs = outline_observations(t, views, tracks)
+    ``size_range`` (metres) or is more uncertain than ``cfg.max_relative_std`` (``parts``: its
+    :func:`~pomona.video.associate.outline_parts`, or None)."""
+    obs = outline_observations(t, views, tracks, parts)
     pts, sig = _track_points(t, cloud)
     try:
         fit = fit_outline_sphere(obs, outline, points=pts, point_sigma=sig)
@@ -575,7 +576,7 @@ def measure_tracks(
         if key is not None and key in fits:
             found = fits[key][0]
         else:
-            found = _fit_sized(t, views, tracks, cloud, cfg, outline, edge_px, (lo, hi))
+            found = _fit_sized(t, views, tracks, cloud, cfg, outline, edge_px, (lo, hi), parts)
             if key is not None:
                 fits[key] = (found, parts)  # the parts kept alive: their ids stay theirs
         _tick(progress, "fruits", k + 1, len(multi))

@@ -668,13 +668,16 @@ def outline_parts(
 
 
 def outline_observations(
-    track: FruitTrack, views: Sequence[View], tracks: Sequence[FruitTrack] = ()
+    track: FruitTrack,
+    views: Sequence[View],
+    tracks: Sequence[FruitTrack] = (),
+    parts: list[tuple[int, tuple, tuple]] | None = None,
 ) -> list[OutlineObservation]:
     """A track's views for :func:`pomona.video.outline.fit_outline_sphere`: each member's mask
     (with its fragments), and as occluders the members of the other ``tracks`` in that view whose
-    centres lie nearer the camera."""
+    centres lie nearer the camera (``parts``: :func:`outline_parts` of them, made already)."""
     out = []
-    for vi, own, occluders in outline_parts(track, views, tracks):
+    for vi, own, occluders in parts or outline_parts(track, views, tracks):
         view = views[vi]
         mask = own[0].mask.copy()
         for inst in own[1:]:
