@@ -219,11 +219,12 @@ def _discs(views: Sequence[View], point_obs, max_pixels: int = 400) -> list[list
         f = 0.5 * (intr.fx + intr.fy)
         row = []
         for k, inst in enumerate(view.instances):
-            crack = mask_outline(inst.mask)
+            mask = inst.mask  # a CropInstance makes its full-frame mask anew at each read
+            crack = mask_outline(mask)
             if len(crack) < 3:
                 continue
             (cx, cy), rad = cv2.minEnclosingCircle(crack.astype(np.float32))
-            vv, uu = np.nonzero(inst.mask)
+            vv, uu = np.nonzero(mask)
             step = max(1, len(uu) // max_pixels)
             d = np.array([(cx - intr.cx) / intr.fx, (cy - intr.cy) / intr.fy, 1.0])
             ray = R.T @ (d / np.linalg.norm(d))
