@@ -43,6 +43,7 @@ from pomona.camera import CameraIntrinsics
 from pomona.errors import InputError
 from pomona.segment2d import Instance
 from pomona.video.cones import ray_normal_equations
+from pomona.video.crops import CropInstance
 from pomona.video.outline import OutlineObservation, mask_outline
 
 log = logging.getLogger(__name__)
@@ -85,7 +86,8 @@ class View:
             raise InputError(f"view {self.name}: intrinsics must be a CameraIntrinsics")
         shape = (self.intrinsics.height, self.intrinsics.width)
         for k, inst in enumerate(self.instances):
-            if inst.mask.shape != shape:
+            # a CropInstance's shape, not its mask (made anew, full frame, at each read)
+            if tuple(inst.shape if isinstance(inst, CropInstance) else inst.mask.shape) != shape:
                 raise InputError(
                     f"view {self.name}: instance {k}'s mask is {inst.mask.shape}, the image {shape}"
                 )
