@@ -98,9 +98,7 @@ def draw_ball(r: RenderOutput, ball: ReferenceBall, light: Lighting) -> RenderOu
     n_cam = (p - c_cam) / rad
     n_world = n_cam @ R.T
     albedo = np.asarray(BALL_ALBEDO[ball.color])
-    irr = light.ambient * (0.75 + 0.25 * n_world[:, 2]) + light.sun * np.clip(
-        n_world @ light.sun_dir, 0, None
-    )
+    irr = light.irradiance(n_world)
     sub_rad = np.zeros((len(su), 3))
     sub_rad[front] = albedo * irr[:, None]
     shape = (v1 - v0, u1 - u0, _SUB * _SUB)

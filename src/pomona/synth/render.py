@@ -80,6 +80,22 @@ class Lighting:
             ]
         )
 
+    def irradiance(self, normal: np.ndarray, sky_vis=1.0, lit=1.0) -> np.ndarray:
+        """Irradiance on Lambertian surfaces: ``ambient * sky_vis * (0.75 + 0.25 n_z) + sun *
+        max(0, n.s) * lit``.
+
+        Args:
+            normal: (N, 3) unit world normals.
+            sky_vis: (N,) or scalar share of the sky seen (a stand-in for ambient occlusion).
+            lit: (N,) or scalar share of the sun reaching the surface (cast shadows).
+
+        Returns:
+            (N,) irradiance, linear units.
+        """
+        hemi = 0.75 + 0.25 * normal[:, 2]
+        ndl = np.clip(normal @ self.sun_dir, 0, None)
+        return self.ambient * sky_vis * hemi + self.sun * ndl * lit
+
 
 LIGHTING_PRESETS: dict[str, Lighting] = {
     # Overcast: soft light from the whole sky, faint sun, no hard shadows.
@@ -705,14 +721,12 @@ def render(
         lit[solid] = smap.lit(p[solid])
     timings["shadows"] = time.perf_counter() - tic
     tic = time.perf_counter()
-    ndl = np.clip(normal @ s_dir, 0, None)
     rel = (p - scene.canopy_center) / scene.canopy_radii
     rho = np.linalg.norm(rel, axis=1)
     sky_vis = np.where(
         np.isin(surface, (LEAF, FRUIT, BRANCH)), np.clip(0.35 + 0.65 * rho**2, 0.35, 1), 1
     )
-    hemi = 0.75 + 0.25 * normal[:, 2]
-    rad = albedo * (light.ambient * sky_vis * hemi + light.sun * ndl * lit)[:, None]
+    rad = albedo * light.irradiance(normal, sky_vis, lit)[:, None]
     # Leaves pass some light through: a lit leaf seen from its shadow side glows a little.
     leafs = surface == LEAF
     rad[leafs] += (
