@@ -6,6 +6,8 @@ Training data, any mix of:
   ``DIR/depth/NAME.png`` (as ``pomona rgbd`` reads them, ``DIR/intrinsics.json`` for the depth
   scale) and ``DIR/instances/NAME.png`` (uint16, 0 = background, one id per fruit), which
   ``pomona synth rgbd`` writes;
+* **video folders** as ``pomona synth video`` writes them: ``DIR/frames/NAME.png`` and
+  ``DIR/instances/NAME.png`` (uint16 ids), colour only (no depth);
 * **COCO instance files** (``instances.json`` with polygon or RLE masks, the images beside it or
   under ``images/``), a user's own labelled photographs; an annotation with a box but no mask
   (box-labelled datasets) is learnt as the ellipse inscribed in its box; depth, if any, as
@@ -47,7 +49,7 @@ from pomona.segment2d.maskrcnn import (
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TrainConfig", "TrainingSample", "load_samples", "train_maskrcnn"]
+__all__ = ["TrainConfig", "TrainingSample", "load_samples", "train_maskrcnn", "video_samples"]
 
 
 @dataclass(frozen=True)
@@ -151,6 +153,34 @@ def _sequence_samples(root: Path, depth_scale: float | None) -> list[TrainingSam
     return out
 
 
+def video_samples(root: str | Path, *, every: int = 1) -> list[TrainingSample]:
+    """The labelled frames of a video folder (``pomona synth video``'s layout: ``frames/NAME.png``
+    and ``instances/NAME.png``), every ``every``-th frame in name order, colour only (no depth).
+
+    Raises:
+        InputError: no ``frames/`` or ``instances/`` folder, ``every`` below 1, or no frame
+            with its instance map.
+    """
+    root = Path(root)
+    if every < 1:
+        raise InputError(f"every must be at least 1, got {every}")
+    if not (root / "frames").is_dir() or not (root / "instances").is_dir():
+        raise InputError(
+            f"{root}: a video folder for training needs frames/ and instances/ (PNG, uint16 ids "
+            "per fruit), as `pomona synth video` writes"
+        )
+    out = []
+    for color in sorted((root / "frames").glob("*.png"))[::every]:
+        inst = root / "instances" / color.name
+        if not inst.is_file():
+            log.warning("%s: no instance map %s, left out", color, inst)
+            continue
+        out.append(TrainingSample(color.stem, color, None, 1.0, inst))
+    if not out:
+        raise InputError(f"{root}: no frame in frames/ has its instance map in instances/")
+    return out
+
+
 def _coco_samples(path: Path, depth_scale: float | None, category: str | None):
     from pomona.io.coco import ellipse_in_box, read_coco
 
@@ -203,14 +233,17 @@ def load_samples(
     """The labelled images of RGB-D sequence folders and COCO files (module docstring).
 
     Args:
-        sources: folders (pomona RGB-D sequences with ``instances/``) and ``.json`` COCO files.
+        sources: folders (pomona RGB-D sequences with ``instances/``, or video folders with
+            ``frames/`` and ``instances/``) and ``.json`` COCO files.
         depth_scale: depth units per metre (default: the sequence's, else 1000).
         category: of COCO files, only annotations of this category (default: all).
     """
     samples: list[TrainingSample] = []
     for src in sources:
         p = Path(src)
-        if p.is_dir():
+        if p.is_dir() and (p / "frames").is_dir() and not (p / "color").is_dir():
+            samples += video_samples(p)
+        elif p.is_dir():
             samples += _sequence_samples(p, depth_scale)
         elif p.is_file() and p.suffix.lower() == ".json":
             samples += _coco_samples(p, depth_scale, category)
