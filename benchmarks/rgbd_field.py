@@ -21,6 +21,8 @@ field: edges off 1-3 px, leaf bits, a shaded side missed), and sized by:
 
 The baselines' "fused" figure is the mean of a fruit's per-frame estimates. Metrics
 (:func:`pomona.eval.baselines.size_metrics`) over the fruits every method sized.
+The segmenter row (:mod:`rgbd_field_detect`): the road with its own colour segmenter on the field
+level's frames, detections matched to the true fruits.
 Ablation (``--ablation``): each artefact alone on top of the ideal sensor, and the field less
 each, and the skin offset at 6 and 10 mm, on the first two frames of the two Azure sequences
 (pomona only).
@@ -59,6 +61,7 @@ from pomona.synth.render import get_lighting, render
 from pomona.synth.scene import SceneConfig, make_scene, rgbd_camera_poses
 from pomona.synth.sensors import get_sensor, simulate
 from pomona.synth.truth import frame_truth
+from rgbd_field_detect import SEG_HEAD, SegFrame, fmt_segmenter, score_segmenter
 
 # name, sensor, colour resolution, lighting, seed, frames
 SEQS = [
@@ -166,10 +169,17 @@ def _safe(fn, *args, **kw) -> float:
 
 
 def run_sequence(
-    cache: Cache, seq, variant: Variant, frames: int, config, baselines: bool = True
+    cache: Cache,
+    seq,
+    variant: Variant,
+    frames: int,
+    config,
+    baselines: bool = True,
+    seg_out: list | None = None,
 ) -> list[dict]:
     """One row per (frame, fruit) sized: truth, pomona (frame and fused), the baselines (NaN
-    without ``baselines``)."""
+    without ``baselines``). With ``seg_out``, the road also runs each frame with its own
+    segmenter (``config.segmenter``) and appends a :class:`rgbd_field_detect.SegFrame`."""
     rows, results, depths = [], [], []
     rng = np.random.default_rng(seq[4] + cache.seed_offset + 3)
     for i in range(frames):
@@ -186,6 +196,11 @@ def run_sequence(
         )
         results.append(res)
         depths.append((sf.depth_m, sf.intrinsics))
+        if seg_out is not None:
+            seg = road.process_frame(sf.color, sf.depth_m, sf.intrinsics, config=config, rng=i)
+            seg_out.append(
+                SegFrame(seq[0], i, seg, r.instance_ids, truth.fruits, sf.depth_m, sf.intrinsics)
+            )
         owner = _owners(res, masks)
         for k, (t, m) in enumerate(zip(fruits, masks, strict=True)):
             j = owner.get(k)
@@ -287,13 +302,19 @@ HEAD = (
 
 
 def run_level(
-    cache, variant: Variant, config, frames: int | None = None, n_seqs=None, baselines=True
+    cache,
+    variant: Variant,
+    config,
+    frames: int | None = None,
+    n_seqs=None,
+    baselines=True,
+    seg_out: list | None = None,
 ):
     """(per-frame rows, fruit-level rows) of the first ``n_seqs`` sequences (all) at
-    ``variant``, ``frames`` frames each (all)."""
+    ``variant``, ``frames`` frames each (all); ``seg_out``: see :func:`run_sequence`."""
     rows = []
     for seq in SEQS[:n_seqs]:
-        rows += run_sequence(cache, seq, variant, frames or seq[5], config, baselines)
+        rows += run_sequence(cache, seq, variant, frames or seq[5], config, baselines, seg_out)
     return rows, _fruit_level(rows)
 
 
@@ -321,6 +342,21 @@ def print_by_visible(name: str, rows) -> None:
         print(f"| {name:<6} | {label:<8} | {t['pomona'].n:4d} | {cells} | {zr:5.2f} |")
 
 
+def print_segmenter(frames: list, sizing: str) -> None:
+    """The road with its own colour segmenter on the field frames (:mod:`rgbd_field_detect`)."""
+    print()
+    print(
+        "The road with its colour segmenter (as `pomona rgbd --sizing field` runs on a sensor), "
+        "detections matched to the true fruits (IoU >= 0.5): diameter error of the matched, mm"
+    )
+    print(SEG_HEAD)
+    out = score_segmenter(frames)
+    for mode, label in (("frame", "each frame"), ("fused", "fused (tracked)")):
+        print(
+            fmt_segmenter(f"field, pomona, colour segmenter, --sizing {sizing}, {label}", out[mode])
+        )
+
+
 def main_field(
     seed_offset: int, ablation: bool, quick: bool = False, sizing: str = "field"
 ) -> None:
@@ -337,9 +373,9 @@ def main_field(
     print(f"field sizing benchmark, seeds {[s[4] + seed_offset for s in SEQS]} "
           f"(offset {seed_offset}), {sum(s[5] for s in SEQS)} frames per level, "
           f"sizing options: {sizing}")  # fmt: skip
-    levels = {}
+    levels, seg_frames = {}, []
     for v in (IDEAL, FIELD_V):
-        levels[v.name] = run_level(cache, v, config)
+        levels[v.name] = run_level(cache, v, config, seg_out=seg_frames if v is FIELD_V else None)
         print(f"  {v.name}: {time.perf_counter() - t0:.0f} s")
     print()
     print("Diameter error, mm (n: fruits every method sized; z: error / pomona's stated std):")
@@ -353,6 +389,7 @@ def main_field(
     print("|---|---|---|---|---|---|---|")
     for name, (rows, _f) in levels.items():
         print_by_visible(name, rows)
+    print_segmenter(seg_frames, sizing)
     if ablation:
         print()
         print(
