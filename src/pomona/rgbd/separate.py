@@ -15,6 +15,8 @@ group of points per fruit:
 * :func:`pomona.rgbd.trim.trim_foreign` takes out of the mask the regions whose depth belongs to
   none of the groups (a neighbour behind, background the colour mask ran onto);
 * :func:`split_mask` shares the instance mask among the groups;
+* :func:`pomona.rgbd.neck.neck_split` splits a group's mask that is two touching round fruits
+  (a neck between two rim circles) where the depth could not;
 * :func:`separate_fruits` does all of it for one instance;
 * :func:`leftovers` finds the sizeable regions of an instance's mask that no fruit took (a fruit
   mostly hidden behind another, merged into its instance), to be separated in turn.
@@ -39,6 +41,7 @@ from pomona.fit import detect_spheres, fit_sphere_ransac
 from pomona.fit.sphere import distances
 from pomona.rgbd.cluster import manifold_optics
 from pomona.rgbd.frustum import Frustum
+from pomona.rgbd.neck import NeckSplitConfig, neck_split
 from pomona.rgbd.sphere import SizePrior, SphereModel
 from pomona.rgbd.trim import MaskTrim, drop_foreign, trim_foreign, trim_mask
 from pomona.voxels import voxel_groups
@@ -113,6 +116,8 @@ class SeparateConfig:
             ``min_sphere_share`` of the cluster's) and its sphere this share of them as inliers.
         trim: which regions of the mask whose depth belongs to no fruit group leave it
             (:func:`pomona.rgbd.trim.trim_foreign`).
+        neck: a fruit's mask that is two touching round lobes on two rim circles is two fruits
+            (:func:`pomona.rgbd.neck.neck_split`; each needs ``split_min_points`` points).
     """
 
     cluster: bool | str = "auto"
@@ -142,6 +147,7 @@ class SeparateConfig:
     colour_min_points: int = 60
     colour_support: float = 0.5
     trim: MaskTrim = field(default_factory=MaskTrim)
+    neck: NeckSplitConfig = field(default_factory=NeckSplitConfig)
 
 
 @dataclass(frozen=True)
@@ -443,13 +449,30 @@ def separate_fruits(
         ]
     mask = trim_foreign(mask, frustum, groups, cfg.trim)
     if len(groups) == 1:
-        return [(mask, groups[0])]
-    lab = np.full(len(frustum.points_cam), -1)
-    for k, g in enumerate(groups):
-        lab[g] = k
-    keep = lab >= 0
-    masks = split_mask(mask, frustum.pixels[keep], lab[keep])
-    return list(zip(masks, groups, strict=True))
+        parts = [(mask, groups[0])]
+    else:
+        lab = np.full(len(frustum.points_cam), -1)
+        for k, g in enumerate(groups):
+            lab[g] = k
+        keep = lab >= 0
+        parts = list(zip(split_mask(mask, frustum.pixels[keep], lab[keep]), groups, strict=True))
+    return [p for m, g in parts for p in _split_neck(m, g, frustum, cfg)]
+
+
+def _split_neck(
+    mask: np.ndarray, group: np.ndarray, frustum: Frustum, cfg: SeparateConfig
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """One fruit's ``(mask, point indices)`` as two where its outline is two touching round
+    fruits (:func:`pomona.rgbd.neck.neck_split`), each with its pixels' points."""
+    parts = neck_split(mask, cfg.neck)
+    if len(parts) == 1:
+        return [(mask, group)]
+    px = frustum.pixels[group]
+    on_a = parts[0][px[:, 1], px[:, 0]]
+    split = [(parts[0], group[on_a]), (parts[1], group[~on_a])]
+    if min(len(g) for _m, g in split) < cfg.split_min_points:
+        return [(mask, group)]
+    return split
 
 
 def leftovers(

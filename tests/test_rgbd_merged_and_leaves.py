@@ -1,0 +1,100 @@
+"""Merged neighbours split by their outline's neck; flat leaf outlines rejected by their depth."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from pomona.camera import CameraIntrinsics
+from pomona.rgbd.neck import NeckSplitConfig, neck_split
+from pomona.segment2d import Instance
+from spheres import render_spheres
+
+YY, XX = np.indices((140, 220))
+
+
+def _disc(cx, cy, r):
+    return (XX - cx) ** 2 + (YY - cy) ** 2 <= r * r
+
+
+def _iou(a, b):
+    return np.count_nonzero(a & b) / np.count_nonzero(a | b)
+
+
+@pytest.mark.parametrize("overlap", [0.0, 4.0])
+def test_two_touching_discs_are_split_into_each(overlap):
+    a, b = _disc(70, 70, 32), _disc(70 + 32 + 26 - overlap, 72, 26)
+    parts = neck_split(a | b)
+    assert len(parts) == 2
+    big, small = sorted(parts, key=np.count_nonzero, reverse=True)
+    assert _iou(big, a) > 0.95 and _iou(small, b) > 0.93
+
+
+@pytest.mark.parametrize(
+    "mask",
+    [
+        _disc(110, 70, 42),  # one fruit
+        _disc(110, 70, 42) & ~((XX > 106) & (XX < 114)),  # a leaf across it: two lobes, one circle
+        _disc(110, 70, 42) & ~(np.abs((XX - 110) - 0.6 * (YY - 70)) < 4),  # the same, slanted
+        _disc(110, 70, 42) & ~_disc(152, 70, 16),  # a bite out of its side
+        _disc(110, 70, 42) | ((XX > 150) & (XX < 190) & (np.abs(YY - 70) < 6)),  # a leaf bit
+        _disc(80, 70, 32) | _disc(120, 72, 30),  # two overlapping far (no neck): left alone
+    ],
+)
+def test_one_fruit_is_not_split(mask):
+    assert len(neck_split(mask)) == 1
+
+
+def test_disabled_neck_split_keeps_the_mask():
+    m = _disc(70, 70, 32) | _disc(128, 72, 26)
+    assert len(neck_split(m, NeckSplitConfig(enabled=False))) == 1
+
+
+CAM = CameraIntrinsics(480, 360, 900.0, 900.0, 239.5, 179.5)
+
+
+class _Given:
+    complete_masks = False
+
+    def __init__(self, masks):
+        self.masks = masks
+
+    def segment(self, color, depth_m=None):
+        return [Instance.from_mask(m, 1.0) for m in self.masks]
+
+
+def _road(neck: bool):
+    from pomona.pipelines import rgbd as road
+    from pomona.rgbd.sizing_config import field_sizing
+
+    cfg = road.RGBDConfig()
+    # The depth cannot tell the two apart here (no clustering, no sphere split, no leftovers):
+    # the outline must.
+    sep = replace(
+        cfg.separate, cluster=False, sphere_split=False, neck=NeckSplitConfig(enabled=neck)
+    )
+    left = replace(cfg.leftovers, min_fraction=0.0)
+    return road, replace(cfg, sizing=field_sizing(cfg.sizing), separate=sep, leftovers=left)
+
+
+def _pair(r1=0.040, r2=0.034, z=1.3, noise=0.0015):
+    c1, c2 = np.array([-0.95 * r1, 0.0, z]), np.array([0.95 * r2, 0.01, z + 0.005])
+    ids, depth = render_spheres([(c1, r1), (c2, r2)], wall=2.0, cam=CAM)
+    depth = depth + np.random.default_rng(0).normal(0.0, noise, depth.shape)
+    color = np.zeros((*depth.shape, 3), np.uint8)
+    color[:] = (50, 110, 40)
+    color[ids > 0] = (185, 40, 35)
+    return ids, depth, color
+
+
+@pytest.mark.parametrize("neck", [True, False])
+def test_the_road_sizes_two_merged_neighbours_as_two(neck):
+    road, cfg = _road(neck)
+    ids, depth, color = _pair()
+    res = road.process_frame(color, depth, CAM, config=cfg, segmenter=_Given([ids > 0]), rng=0)
+    sizes = sorted(f.estimate.diameter for f in res.fruits)
+    if not neck:  # without it: one fruit, the other lost in it
+        assert len(sizes) == 1
+        return
+    assert len(sizes) == 2
+    assert sizes == pytest.approx([0.068, 0.080], abs=0.003)
