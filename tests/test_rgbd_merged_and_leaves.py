@@ -98,3 +98,42 @@ def test_the_road_sizes_two_merged_neighbours_as_two(neck):
         return
     assert len(sizes) == 2
     assert sizes == pytest.approx([0.068, 0.080], abs=0.003)
+
+
+def _measure(depth, mask, flat_share):
+    from pomona.rgbd.sizing import measure_fruit_rgbd
+    from pomona.rgbd.sizing_config import field_sizing
+
+    cfg = replace(field_sizing(), flat_max_share=flat_share)
+    color = np.zeros((*depth.shape, 3), np.uint8)
+    color[:] = (50, 110, 40)
+    color[mask] = (185, 40, 35)
+    return measure_fruit_rgbd(mask, depth, CAM, config=cfg, color=color, rng=0)
+
+
+@pytest.mark.parametrize("flat_share", [0.4, 0.0])
+def test_a_flat_patch_outlined_as_a_fruit_is_left_out(flat_share):
+    # A leaf 1.25 m away, tilted, 70 mm across, with 1.5 mm of noise, outlined as a fruit.
+    ids, _ = render_spheres([(np.array([0.0, 0.0, 1.285]), 0.035)], wall=2.0, cam=CAM)
+    mask = ids > 0
+    u = np.arange(CAM.width)[None, :] + np.zeros((CAM.height, 1))
+    depth = 1.25 + 0.3 * (u - CAM.cx) / CAM.fx * 1.25
+    depth = depth + np.random.default_rng(1).normal(0.0, 0.0015, depth.shape)
+    depth = np.where(mask, depth, 2.0)
+    est = _measure(depth, mask, flat_share)
+    if flat_share > 0:
+        assert est is None
+    else:  # without the rule the leaf is a fruit of about its outline's size
+        assert est is not None and abs(est.diameter - 0.070) < 0.012
+
+
+@pytest.mark.parametrize("visible", [1.0, 0.6])
+def test_a_fruit_is_kept_and_sized(visible):
+    c = np.array([0.0, 0.0, 1.285])
+    ids, depth = render_spheres([(c, 0.035)], wall=2.0, cam=CAM)
+    depth = depth + np.random.default_rng(2).normal(0.0, 0.0015, depth.shape)
+    u = np.arange(CAM.width)[None, :]
+    edge = CAM.cx + (2 * visible - 1) * 0.035 / 1.285 * CAM.fx
+    mask = (ids > 0) & (u <= edge)
+    est = _measure(depth, mask, 0.4)
+    assert est is not None and abs(est.diameter - 0.070) < 0.004

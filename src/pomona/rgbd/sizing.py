@@ -29,6 +29,7 @@ from pomona.fit import RansacParams, SphereFit, fit_sphere_ransac
 from pomona.records import size_confidence
 from pomona.rgbd.candidate import Candidate
 from pomona.rgbd.estimate import FruitEstimate
+from pomona.rgbd.flatness import is_flat
 from pomona.rgbd.fusion import center_prior, size_fruit
 from pomona.rgbd.outline import one_surface, outline_only, outline_reading, usable_silhouette
 from pomona.rgbd.population import shrink_to_population, state_disagreement, state_mask_edge
@@ -105,7 +106,24 @@ def measure_fruit_rgbd(
         # fruit's missing returns, with background and flying pixels in them): placed by the
         # median of those points it would be metres off. The outline alone locates it.
         return outline_only(sil, len(points), cfg)
-    return size_fruit(outline, sil, sph, points, mask, intrinsics, cfg)
+    est = size_fruit(outline, sil, sph, points, mask, intrinsics, cfg)
+    if est is not None and cfg.flat_max_share > 0 and _flat(points, est, cfg):
+        log.debug("flat where a fruit of %.0f mm would bulge: left out", 1000 * est.diameter)
+        return None
+    return est
+
+
+def _flat(points: np.ndarray, est: FruitEstimate, cfg: SizingConfig) -> bool:
+    """Whether ``points`` are too flat for the fruit ``est`` (a leaf; ``cfg.flat_max_share``)."""
+    noise = cfg.ransac_max_distance / 3.0
+    return is_flat(
+        points,
+        est.center,
+        est.radius,
+        noise,
+        min_sigmas=cfg.flat_min_sigmas,
+        max_share=cfg.flat_max_share,
+    )
 
 
 def measuring_params(cfg: SizingConfig) -> RansacParams:

@@ -101,6 +101,11 @@ class SizingConfig:
         minor_weight: with ``largest_width``, the diameter is the major axis less this share of
             its excess over the minor: a tall (prolate) fruit's equator is its outline's minor
             axis, and the outline alone does not tell tall from flat.
+        flat_max_share, flat_min_sigmas: a fruit is left out when its points' relief (RMS
+            distance from their best plane) is under ``flat_max_share`` of the relief its
+            measured sphere would show along the same rays, where that is at least
+            ``flat_min_sigmas`` depth noises (a third of ``ransac_max_distance``): a leaf
+            outlined as a fruit is flat (:func:`pomona.rgbd.flatness.is_flat`; 0: never).
         trim: which regions of the mask whose depth lies off the fruit's sphere leave it before
             the outline is fitted (:func:`pomona.rgbd.trim.trim_to_sphere`).
         silhouette: the outline fit's options (:class:`pomona.rgbd.silhouette.SilhouetteConfig`).
@@ -137,6 +142,8 @@ class SizingConfig:
     disagreement: float = 0.5
     largest_width: bool = False
     minor_weight: float = 0.0
+    flat_max_share: float = 0.0
+    flat_min_sigmas: float = 3.0
     trim: MaskTrim = field(default_factory=MaskTrim)
     silhouette: SilhouetteConfig = field(default_factory=SilhouetteConfig)
 
@@ -163,6 +170,7 @@ FIELD_SIZING = {
     "minor_weight": 0.1,
     "sphere_radius_rmse": 6.0,
     "mask_edge_px": 1.0,
+    "flat_max_share": 0.4,
 }
 FIELD_SILHOUETTE = {"snap_search_px": 4.0, "rim_tol_px": 1.5}
 
@@ -175,7 +183,8 @@ def field_sizing(base: SizingConfig | None = None) -> SizingConfig:
     the diameter read as the outline's largest width (``largest_width``, ``minor_weight``: an
     oblate fruit at any orientation) and a sphere's radius on field depth trusted less
     (``sphere_radius_rmse``), and a mask edge left off the limb by less after the search
-    (``mask_edge_px``, what is stated). The defaults keep to masks that follow the colour edge
+    (``mask_edge_px``, what is stated), and an outline whose depth is flat where a fruit of its
+    size would bulge left out (``flat_max_share``: a leaf the segmenter took). The defaults keep to masks that follow the colour edge
     of fruit hanging stem up, as the ideal benchmark's segmenters give them: there the two-sided
     search and the largest width each cost (benchmarks/DECISIONS.md)."""
     cfg = base or SizingConfig()
