@@ -1,7 +1,7 @@
 """The video road on generated phone videos: counts, sizes, scale, calibration, time per stage.
 
 Run: ``.venv/bin/python benchmarks/bench_video.py [--set validation|heldout|both] [--seconds 6]
-[--resolution 640x360] [--work DIR] [--skip-baseline]``
+[--resolution 640x360] [--work DIR] [--skip-baseline] [--weights MODEL [--min-score S]]``
 
 Videos: ``pomona synth video`` walks (30 fps, a 90-degree arc at 1.5 m with hand wobble, roll,
 shake and motion-blurred frames; ArUco boards of 100 mm markers in front of the canopy; touching
@@ -16,6 +16,10 @@ focal length off: ``bench_video_scale.py`` compares the two):
 
 * ``road``: ``pomona video`` as a user runs it: Apple3D's keyframe rule, the colour (L*a*b*
   K-means) segmenter, marker scale, association, each fruit's size from its outlines;
+* ``road (Mask R-CNN)`` (with ``--weights``): the road with a trained colour-only Mask R-CNN
+  (``benchmarks/train_video.py``: walks of seeds 3000-3011) as its segmenter
+  (``pomona video --segmenter maskrcnn --weights MODEL``), and its inference time per keyframe on
+  one torch thread;
 * ``road, true masks``: the same with the true instance masks (the 3D stages alone);
 * ``every 4th frame``: the paper's frame choice (``--every``) with the true masks;
 * ``paper RANSAC``: Apple3D's sizing: OpenCV SGBM dense points of the true masks fused over the
@@ -153,6 +157,32 @@ def outline_row(res) -> str:
     )
 
 
+def infer_time(cfg: VideoConfig, out: Path) -> str:
+    """The Mask R-CNN's inference time per keyframe on one torch thread (median over the run's
+    keyframes in ``out/keyframes/``), the model loaded once beforehand."""
+    import torch
+
+    from pomona.io.rgbd import read_color
+    from pomona.segment2d import make_segmenter
+
+    seg = make_segmenter("maskrcnn", weights=cfg.weights)
+    files = sorted((out / "keyframes").glob("*.*"))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    times = []
+    try:
+        seg.segment(read_color(files[0]))
+        for f in files:
+            image = read_color(f)
+            t0 = time.perf_counter()
+            seg.segment(image)
+            times.append(time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(threads)
+    h, w = image.shape[:2]
+    return f"{1000 * np.median(times):.0f} ms a {w}x{h} keyframe (median of {len(times)})"
+
+
 def _fmt(m, wall: float | None) -> str:
     f = m.as_dict()
     return (
@@ -176,14 +206,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--rows",
         default=None,
-        help="only these rows, comma-separated keys: road, truth, selfcal, every4, and outline "
+        help="only these rows, comma-separated keys: road, maskrcnn (needs --weights), truth, "
+        "selfcal, every4, and outline "
         "(the outline stage timed on the truth row's tracks, analytic Jacobian against forward "
-        "differences; needs truth) (default all but outline)",
+        "differences; needs truth) (default all but outline; maskrcnn with --weights)",
+    )
+    ap.add_argument(
+        "--weights", default=None, help="a trained Mask R-CNN (.pt) for the maskrcnn row"
+    )
+    ap.add_argument(
+        "--min-score", type=float, default=None, help="the maskrcnn row's least instance score"
     )
     ap.add_argument(
         "--skip-tables", action="store_true", help="leave out Apple3D's Tables 1-2 (bench_fit.py)"
     )
     args = ap.parse_args(argv)
+    if args.rows and "maskrcnn" in args.rows.split(",") and args.weights is None:
+        ap.error("the maskrcnn row needs --weights MODEL (benchmarks/train_video.py makes one)")
     w, h = (int(v) for v in args.resolution.lower().split("x"))
     work = Path(args.work)
     sets = list(SETS) if args.set == "both" else [args.set]
@@ -196,6 +235,12 @@ def main(argv: list[str] | None = None) -> int:
             base = VideoConfig(scale=ScaleConfig(marker_side_m=0.1))
             rows = {
                 "road": (base, intr),
+                "road (Mask R-CNN)": (
+                    replace(
+                        base, segmenter="maskrcnn", weights=args.weights, min_score=args.min_score
+                    ),
+                    intr,
+                ),
                 "road, true masks": (replace(base, masks_dir=str(video / "instances")), intr),
                 "road, true masks, self-cal": (
                     replace(base, masks_dir=str(video / "instances"), calibration=None),
@@ -208,10 +253,13 @@ def main(argv: list[str] | None = None) -> int:
             }
             timing = args.rows is not None and "outline" in args.rows.split(",")
             if args.rows:
-                keys = dict(zip(("road", "truth", "selfcal", "every4"), rows, strict=True))
+                names = ("road", "maskrcnn", "truth", "selfcal", "every4")
+                keys = dict(zip(names, rows, strict=True))
                 rows = {keys[k]: rows[keys[k]] for k in args.rows.split(",") if k != "outline"}
+            elif args.weights is None:
+                del rows["road (Mask R-CNN)"]
             for row, (cfg, intrinsics) in rows.items():
-                out = work / "runs" / f"{video.name}_{row.replace(' ', '_').replace(',', '')}"
+                out = work / "runs" / f"{video.name}_{_slug(row)}"
                 m, res, wall = run_row(video, out, cfg, intrinsics)
                 pooled.setdefault(row, []).append(m)
                 if row == "road, true masks":
@@ -222,6 +270,10 @@ def main(argv: list[str] | None = None) -> int:
                     f"{len(res.keyframes.names)} | stages s: {times}"
                 )
                 sys.stdout.flush()
+                if row == "road (Mask R-CNN)":
+                    print(
+                        f"[{name} seed {seed}] {'Mask R-CNN, one thread':30s} {infer_time(cfg, out)}"
+                    )
             if timing and "road, true masks" in rows:
                 print(
                     f"[{name} seed {seed}] {'outline stage, true masks':30s} {outline_row(truth_res)}"
@@ -247,6 +299,11 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _slug(row: str) -> str:
+    """A row's run folder name: "road, true masks" -> "road_true_masks"."""
+    return row.replace(" ", "_").replace(",", "").replace("(", "").replace(")", "")
+
+
 def _pooled(ms) -> str:
     n_t = sum(m.n_true for m in ms)
     n_p = sum(m.n_pred for m in ms)
@@ -260,9 +317,14 @@ def _pooled(ms) -> str:
     rmse = float(np.sqrt(np.mean(err**2))) * 1000
     rmse5 = float(np.sqrt(np.mean(err[views >= 5] ** 2))) * 1000
     scale = np.mean([abs(m.scale_error) for m in ms]) * 100
+    w = np.array([m.n_matched for m in ms], float)
+    centre = [np.average([getattr(m, k) for m in ms], weights=w) * 1000 if w.sum() else np.nan
+              for k in ("center_error", "center_error_relative")]  # fmt: skip
     return (
         f"P {p:.3f} R {r:.3f} F1 {f1:.3f} | RMSE {rmse:.2f} mm (5+ views {rmse5:.2f}) | "
-        f"MAE {np.mean(np.abs(err)) * 1000:.2f} mm | |scale| {scale:.2f} % | "
+        f"MAE {np.mean(np.abs(err)) * 1000:.2f} mm, median {np.median(np.abs(err)) * 1000:.2f}, "
+        f"bias {np.mean(err) * 1000:+.2f} | centre {centre[0]:.1f} mm (relative {centre[1]:.1f}) | "
+        f"|scale| {scale:.2f} % | "
         f"z {np.sqrt(np.mean(z**2)):.2f}, {100 * np.mean(np.abs(z) <= 2):.0f} % in 2 std "
         f"(n {len(err)})"
     )
