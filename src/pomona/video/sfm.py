@@ -61,7 +61,12 @@ class SfmConfig:
         quadratic_overlap: also match images 2, 4, 8, ... ahead (sequential matching).
         max_features: SIFT features kept per image at most.
         max_image_size: longest image side, px, features are extracted at (larger images are
-            downscaled for extraction; keypoints come back in full-size pixels).
+            downscaled for extraction; keypoints come back in full-size pixels). 1024: on 120
+            keyframes at 1920x1080 the SfM took 2.2x less CPU than at 2000 (full size; 3,100
+            features per image instead of 8,100) with the camera centres 0.29 mm RMS from the
+            truth after a similarity (0.20 mm at full size) and the markers' scale within
+            0.03 % (``benchmarks/DECISIONS.md``); images up to 1024 px (640x360 video) are
+            extracted as they are.
         peak_threshold: SIFT's contrast threshold of a feature (lower: more features on
             low-contrast foliage; COLMAP's default 0.0067).
         max_ratio: Lowe's ratio test of a match (best / second-best descriptor distance).
@@ -82,7 +87,7 @@ class SfmConfig:
     overlap: int = 10
     quadratic_overlap: bool = True
     max_features: int = 8192
-    max_image_size: int = 2000
+    max_image_size: int = 1024
     peak_threshold: float = 0.0067
     max_ratio: float = 0.8
     camera_model: str = "auto"
