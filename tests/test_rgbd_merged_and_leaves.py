@@ -137,3 +137,32 @@ def test_a_fruit_is_kept_and_sized(visible):
     mask = (ids > 0) & (u <= edge)
     est = _measure(depth, mask, 0.4)
     assert est is not None and abs(est.diameter - 0.070) < 0.004
+
+
+@pytest.mark.parametrize("agreement", [0.5, 0.0])
+def test_a_leaf_in_front_of_a_fruit_is_not_a_fruit_of_its_own(agreement):
+    from pomona.pipelines import rgbd as road
+    from pomona.rgbd.sizing_config import field_sizing
+
+    # A green leaf 8 cm in front of a red 70 mm fruit, the segmenter's mask over both.
+    ids, depth = render_spheres([(np.array([0.0, 0.0, 1.3]), 0.035)], wall=2.0, cam=CAM)
+    v, u = np.indices(depth.shape)
+    leaf = ((u - 240) / 20) ** 2 + ((v - 185) / 12) ** 2 <= 1
+    depth = np.where(leaf, 1.2 + 0.2 * (u - 240) / 900 * 1.2, depth)
+    depth = depth + np.random.default_rng(0).normal(0.0, 0.0015, depth.shape)
+    color = np.zeros((*depth.shape, 3), np.uint8)
+    color[:] = (50, 110, 40)
+    color[ids > 0] = (185, 40, 35)
+    color[leaf] = (70, 140, 50)
+    cfg = road.RGBDConfig()
+    sep = replace(cfg.separate, colour_agreement=agreement)
+    cfg = replace(cfg, sizing=field_sizing(cfg.sizing), separate=sep)
+    seg = _Given([(ids > 0) | leaf])
+    sizes = [
+        f.estimate.diameter
+        for f in road.process_frame(color, depth, CAM, config=cfg, segmenter=seg, rng=0).fruits
+    ]
+    if agreement:
+        assert sizes == [pytest.approx(0.070, abs=0.002)]
+    else:  # without the colour check the leaf is a fruit too
+        assert len(sizes) == 2

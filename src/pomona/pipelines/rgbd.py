@@ -196,7 +196,14 @@ def _leftover_fruits(
         for region, sel in leftovers(fr, left, cam, cfg.leftovers, cfg.sizing.prior):
             sub = fr.subset(sel)
             parts = separate_fruits(
-                sub, region, cam, cfg.separate, cfg.sizing.sphere, rng, _view_or_none(chroma, win)
+                sub,
+                region,
+                cam,
+                cfg.separate,
+                cfg.sizing.sphere,
+                rng,
+                _view_or_none(chroma, win),
+                instance=mask,
             )
             extra += [Candidate(win, m, inst, sub.points_cam[g]) for m, g in parts]
     if cfg.grow.enabled and extra:

@@ -44,6 +44,7 @@ from pomona.rgbd.frustum import Frustum
 from pomona.rgbd.neck import NeckSplitConfig, neck_split
 from pomona.rgbd.sphere import SizePrior, SphereModel
 from pomona.rgbd.trim import MaskTrim, drop_foreign, trim_foreign, trim_mask
+from pomona.segment2d.color import fruit_chromaticity
 from pomona.voxels import voxel_groups
 
 _ORIGIN = np.zeros(3)
@@ -116,6 +117,12 @@ class SeparateConfig:
             ``min_sphere_share`` of the cluster's) and its sphere this share of them as inliers.
         trim: which regions of the mask whose depth belongs to no fruit group leave it
             (:func:`pomona.rgbd.trim.trim_foreign`).
+        colour_agreement, colour_min_chroma, colour_yellow_offset: the fruits separated from
+            a region an instance's fruits left (:func:`leftovers`) whose share of
+            fruit-coloured pixels (fruit chromaticity,
+            :func:`pomona.segment2d.color.fruit_chromaticity` "auto" with this yellow offset,
+            at least ``colour_min_chroma``) is under ``colour_agreement`` of the whole
+            instance's are not fruit (a leaf in front of the fruit; 0: keep all).
         neck: a fruit's mask that is two touching round lobes on two rim circles is two fruits
             (:func:`pomona.rgbd.neck.neck_split`; each needs ``split_min_points`` points).
     """
@@ -147,6 +154,9 @@ class SeparateConfig:
     colour_min_points: int = 60
     colour_support: float = 0.5
     trim: MaskTrim = field(default_factory=MaskTrim)
+    colour_agreement: float = 0.5
+    colour_min_chroma: float = 15.0
+    colour_yellow_offset: float = 12.0
     neck: NeckSplitConfig = field(default_factory=NeckSplitConfig)
 
 
@@ -419,6 +429,7 @@ def separate_fruits(
     sphere: SphereModel,
     rng: np.random.Generator,
     chroma: np.ndarray | None = None,
+    instance: np.ndarray | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """The fruits behind one instance: ``(mask, point indices)`` each.
 
@@ -428,7 +439,11 @@ def separate_fruits(
         camera: that image's intrinsics.
         cfg: the stage's options; sphere: the fruit's sphere model (size prior, RANSAC).
         chroma: (h, w, 2) a*, b* of that image (:func:`pomona.rgbd.grow.ab_channels`), to tell two
-            fruits of different colours apart where one sphere bridges them (None: not).
+            fruits of different colours apart where one sphere bridges them, and to check the
+            colour of the fruits found in a leftover region (None: neither).
+        instance: (h, w) bool, the whole instance's mask where ``mask`` is a region its fruits
+            left (:func:`leftovers`): the fruits found there must agree with its colour
+            (``cfg.colour_agreement``; None: ``mask`` is the instance, no colour check).
 
     Returns:
         One ``(mask, indices)`` per fruit: its share of ``mask`` and the indices of its points in
@@ -456,7 +471,30 @@ def separate_fruits(
             lab[g] = k
         keep = lab >= 0
         parts = list(zip(split_mask(mask, frustum.pixels[keep], lab[keep]), groups, strict=True))
-    return [p for m, g in parts for p in _split_neck(m, g, frustum, cfg)]
+    parts = [p for m, g in parts for p in _split_neck(m, g, frustum, cfg)]
+    return parts if instance is None else _fruit_coloured(parts, instance, chroma, cfg)
+
+
+def _fruit_share(chroma: np.ndarray, mask: np.ndarray, cfg: SeparateConfig) -> float:
+    """The share of ``mask``'s pixels of fruit colour (:func:`pomona.segment2d.color.
+    fruit_chromaticity`, "auto", at least ``cfg.colour_min_chroma``); ``chroma`` (h, w, 2)
+    uint8 a*, b* (OpenCV's scale)."""
+    ab = chroma[mask].astype(np.float32) - 128.0
+    lab = np.concatenate([np.zeros((len(ab), 1), np.float32), ab], axis=1)
+    c = fruit_chromaticity(lab, "auto", cfg.colour_yellow_offset)
+    return float(np.mean(c >= cfg.colour_min_chroma)) if len(c) else 0.0
+
+
+def _fruit_coloured(parts, mask: np.ndarray, chroma, cfg: SeparateConfig):
+    """The ``parts`` of an instance (``mask``) whose colour agrees with it: a part's share of
+    fruit-coloured pixels at least ``cfg.colour_agreement`` of the instance's (a leaf in front
+    of the fruit, the nearest surface behind the mask, is not fruit)."""
+    if chroma is None or cfg.colour_agreement <= 0:
+        return parts
+    whole = _fruit_share(chroma, mask, cfg)
+    return [
+        (m, g) for m, g in parts if _fruit_share(chroma, m, cfg) >= cfg.colour_agreement * whole
+    ]
 
 
 def _split_neck(
