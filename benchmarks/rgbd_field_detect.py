@@ -101,11 +101,10 @@ def score_frame(det: Detections, ids: np.ndarray, fruits, depth: np.ndarray) -> 
     unmatched = m.pred_to_true < 0
     missed = np.flatnonzero((m.true_to_pred < 0) & ~ignore)
     no_depth = [k for k in missed if np.mean(depth[true[k]] > 0) < MIN_DEPTH_SHARE]
-    matched = [
-        (det.diameters[p], det.stds[p], fruits[t].diameter_m, fruits[t].visible_fraction, fruits[t].id)
-        for p in np.flatnonzero(m.tp)
-        for t in [m.pred_to_true[p]]
-    ]  # fmt: skip
+    matched = []
+    for p in np.flatnonzero(m.tp):
+        t = fruits[m.pred_to_true[p]]
+        matched.append((det.diameters[p], det.stds[p], t.diameter_m, t.visible_fraction, t.id))
     return {
         "n_det": int(n - m.pred_ignored.sum()),
         "tp": int(m.tp.sum()),
@@ -177,12 +176,13 @@ def fmt_segmenter(label: str, s: dict) -> str:
     m = s["sizes"]
     return (
         f"| {label} | {s['n_det']} | {s['precision']:.3f} | {s['recall']:.3f} | {s['leaf']} | "
-        f"{s['merged']} | {s['missed']} ({s['no_depth']}) | {m.n} | {m.mae_mm:5.2f} | {m.rmse_mm:5.2f} | {m.bias_mm:+5.2f} | "
-        f"{m.r2:5.2f} | {m.z_rms:5.2f} | {m.within_2std:.0%} | {s['oversize']} |"
+        f"{s['merged']} | {s['missed']} ({s['no_depth']}) | {m.n} | {m.mae_mm:5.2f} | "
+        f"{m.rmse_mm:5.2f} | {m.bias_mm:+5.2f} | {m.r2:5.2f} | {m.z_rms:5.2f} | "
+        f"{m.within_2std:.0%} | {s['oversize']} |"
     )
 
 
 SEG_HEAD = (
-    "| level, method | detections | P | R | leaf / bg | merged | missed (no depth) | matched | MAE | RMSE | bias | "
-    "R2 | z RMS | <=2sd | >10 mm over |\n" + "|---" * 15 + "|"
+    "| level, method | detections | P | R | leaf / bg | merged | missed (no depth) | matched | "
+    "MAE | RMSE | bias | R2 | z RMS | <=2sd | >10 mm over |\n" + "|---" * 15 + "|"
 )
