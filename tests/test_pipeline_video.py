@@ -70,13 +70,15 @@ def test_outputs_are_written_and_readable(truth_run):
 
 def test_rerun_reuses_every_stage(clip, truth_run):
     out, res = truth_run
-    again = run_video(
-        clip / "video.mp4", out, _cfg(masks_dir=str(clip / "instances")), clip / "intrinsics.json"
-    )
+    # on one thread this time (the first run's fits on one per core): the same fruits
+    cfg = _cfg(masks_dir=str(clip / "instances"), fit_threads=1)
+    again = run_video(clip / "video.mp4", out, cfg, clip / "intrinsics.json")
     assert set(again.reused) == {"keyframes", "masks", "sfm"}
-    np.testing.assert_allclose(
+    np.testing.assert_array_equal(
         [r.diameter for r in again.records], [r.diameter for r in res.records]
     )
+    with pytest.raises(InputError, match="fit_threads"):
+        _cfg(fit_threads=0)
 
 
 def test_without_markers_sizes_stay_in_model_units(clip, tmp_path):

@@ -20,8 +20,10 @@ from pomona.video.associate import (
     View,
     associate,
     outline_observations,
+    outline_parts,
 )
-from pomona.video.outline import fit_outline_sphere
+from pomona.video.crops import CropInstance
+from pomona.video.outline import OutlineObservation, fit_outline_sphere, mask_outline
 from video_synth import rendered
 
 SEEDS = (1, 2)
@@ -140,6 +142,39 @@ def test_a_fruit_split_by_a_leaf_is_one_fruit(scenes):
     assert pieces <= set(host.members) | set(host.fragments)
     obs = outline_observations(host, split_views, tracks)
     assert obs[host.views.index(vi)].mask.sum() == left.sum() + right.sum()
+
+
+def test_outline_windows_give_the_full_frame_outlines(scenes):
+    _, views, _ = scenes[1]
+    crops = [
+        View(
+            v.name,
+            v.cam_from_world,
+            v.intrinsics,
+            tuple(CropInstance.from_mask(i.mask, 1.0) for i in v.instances),
+        )
+        for v in views
+    ]
+    tracks = associate(crops)
+    at_border, n = 0, 0
+    for t in (t for t in tracks if t.multi_view):
+        full_obs = []
+        for o, (_, own, occ) in zip(
+            outline_observations(t, crops, tracks), outline_parts(t, crops, tracks), strict=True
+        ):
+            full = np.logical_or.reduce([i.mask for i in own])
+            f_occ = np.logical_or.reduce([i.mask for i in occ] + [np.zeros_like(full)])
+            y0, x0 = o.origin
+            h, w = o.mask.shape
+            at_border += y0 == 0 or x0 == 0 or y0 + h == full.shape[0] or x0 + w == full.shape[1]
+            got = mask_outline(o.mask, o.occluder) + np.array([x0, y0])
+            np.testing.assert_array_equal(got, mask_outline(full, f_occ))
+            full_obs.append(OutlineObservation(o.cam_from_world, o.intrinsics, full, None, f_occ))
+            n += 1
+        if t.n_views >= 4 and n < 40:
+            a = fit_outline_sphere(outline_observations(t, crops, tracks))
+            assert a.diameter == fit_outline_sphere(full_obs).diameter
+    assert n >= 40 and at_border >= 1
 
 
 def test_a_fruit_seen_once_is_reported_apart(scenes):

@@ -20,3 +20,16 @@ def test_a_cropped_instance_gives_back_the_full_mask_and_box():
     assert c.score == 0.8 and c.label == "apple"
     with pytest.raises(InputError, match="empty"):
         CropInstance.from_mask(np.zeros((4, 4), bool), 0.5)
+
+
+def test_an_instance_from_a_window_is_that_of_its_full_mask():
+    mask = np.zeros((90, 160), bool)
+    mask[20:31, 100:117] = True
+    mask[40, 150] = True
+    window = mask[15:60, 90:160]
+    a = CropInstance.from_crop(window, (15, 90), (90, 160), 0.7, "apple")
+    b = CropInstance.from_mask(mask, 0.7, "apple")
+    assert a.origin == b.origin == (20, 100) and np.array_equal(a.crop, b.crop)
+    assert a.shape == (90, 160) and np.array_equal(a.mask, mask)
+    with pytest.raises(InputError, match="empty"):
+        CropInstance.from_crop(np.zeros((4, 4), bool), (0, 0), (9, 9), 0.5)

@@ -253,6 +253,11 @@ def test_clear_errors():
         fit_outline_sphere([obs[0], (obs[1].cam_from_world, rv.intrinsics, obs[1].mask[:10])])
     with pytest.raises(InputError, match="rotation"):
         fit_outline_sphere([obs[0], (obs[1].cam_from_world * 2, rv.intrinsics, obs[1].mask)])
+    past = OutlineObservation(
+        obs[1].cam_from_world, rv.intrinsics, mask=obs[1].mask[:20, :20], origin=(260, 0)
+    )
+    with pytest.raises(InputError, match="window"):
+        fit_outline_sphere([obs[0], past])
     # The same view twice: the rays to the fruit are parallel.
     with pytest.raises(FitError, match="parallel"):
         fit_outline_sphere([obs[0], obs[0]])
@@ -378,3 +383,26 @@ def test_bleed_cut_sets_a_merged_neighbour_aside():
     assert np.mean(huber) > 3 * np.mean(cut), (huber, cut)
     with pytest.raises(InputError, match="bleed_px"):
         OutlineConfig(bleed_px=1.0)
+
+
+def test_fit_on_spread_views_then_all_agrees(fits):
+    # Fruits seen in 7+ views fitted on 4 spread views first, then finished on all: the same
+    # sizes as fitting all views throughout (measured within 0.05 mm but for a mode change).
+    rv = {seed: rendered(seed) for seed in SEEDS}
+    cfg = OutlineConfig(fit_views=4)
+    diffs, errs, z = [], [], []
+    for f, s, n in fits:
+        if n < 7:
+            continue
+        seed = next(k for k, r in rv.items() if any(g is f for g in r.scene.fruits))
+        sub = fit_outline_sphere(_observations(rv[seed], f.id), cfg)
+        assert sub.n_views == s.n_views or abs(sub.n_views - s.n_views) <= 1
+        diffs.append(sub.diameter - s.diameter)
+        errs.append(sub.diameter - f.diameter_m)
+        z.append(errs[-1] / sub.diameter_std)
+    assert len(diffs) >= 10
+    assert np.median(np.abs(diffs)) < 0.1e-3, diffs
+    assert np.sqrt(np.mean(np.square(errs))) < 1.2e-3
+    assert 0.5 < np.sqrt(np.mean(np.square(z))) < 1.3
+    with pytest.raises(InputError, match="fit_views"):
+        OutlineConfig(fit_views=2)

@@ -86,3 +86,27 @@ def test_one_fruit_is_left_whole_by_the_2d_cut():
     assert n == 0 and len(out[0].instances) == 4
     with pytest.raises(InputError, match="CircleSplitConfig"):
         CircleSplitConfig(min_coverage=0)
+
+
+def test_cropped_instances_are_cut_as_full_masks_are():
+    from pomona.video.crops import CropInstance
+
+    # two touching fruits, and a pair at the image's corner (the crop's window clipped there)
+    masks = [_disc(60, 60, 12) | _disc(79, 62, 11), _disc(4, 6, 9) | _disc(19, 3, 8)]
+    full = [View("a", POSE, K, tuple(Instance.from_mask(m, 0.7) for m in masks))]
+    crops = [View("a", POSE, K, tuple(CropInstance.from_mask(m, 0.7) for m in masks))]
+    for cut in (lambda v: split_by_circles(v, rng=0), _cut_by_spheres):
+        (a,), n_a = cut(full)
+        (b,), n_b = cut(crops)
+        assert n_a == n_b >= 1 and len(a.instances) == len(b.instances)
+        for i, j in zip(a.instances, b.instances, strict=True):
+            assert isinstance(j, CropInstance) and np.array_equal(i.mask, j.mask)
+
+
+def _cut_by_spheres(views):
+    # spheres of radius 0.04 m at 1 m (8 px) on the first fruit of each mask
+    tracks = [FruitTrack(members=((0, k),), center=c, radius=0.04) for k, c in enumerate(_AT)]
+    return split_by_spheres(views, tracks, [(t.center, 0.04) for t in tracks])
+
+
+_AT = [np.array([(u - 79.5) / 200, (v - 59.5) / 200, 1.0]) for u, v in ((60, 60), (4, 6))]

@@ -17,8 +17,10 @@ each whose key is unchanged (:mod:`pomona.io.stage_cache`) and recomputes the re
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -164,6 +166,8 @@ class VideoConfig:
             (:func:`pomona.video.resplit.split_by_spheres`); None: one pass.
         max_relative_std: a fruit whose diameter's standard uncertainty exceeds this share of
             the diameter is not counted as sized (reported among the unsized).
+        fit_threads: threads the fruits' outline fits run on (-1: one per CPU core this
+            process may use); each fit is one fruit's alone, so the results do not depend on it.
         seed: seeds the segmenter's random parts.
     """
 
@@ -196,6 +200,7 @@ class VideoConfig:
     circle_split: CircleSplitConfig | None = field(default_factory=CircleSplitConfig)
     resplit: ResplitConfig | None = field(default_factory=ResplitConfig)
     max_relative_std: float = 0.25
+    fit_threads: int = -1
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -206,6 +211,8 @@ class VideoConfig:
             raise InputError("min_views must be >= 2 and max_relative_std > 0")
         if not 0 <= self.duplicate_frac < 1:
             raise InputError(f"duplicate_frac must be in [0, 1), got {self.duplicate_frac}")
+        if self.fit_threads == 0 or self.fit_threads < -1:
+            raise InputError(f"fit_threads must be -1 (all) or positive, got {self.fit_threads}")
         if self.every_nth is not None and self.every_nth < 1:
             raise InputError(f"every_nth must be >= 1, got {self.every_nth}")
 
@@ -545,6 +552,37 @@ def _fit_sized(t, views, tracks, cloud, cfg: VideoConfig, outline, edge_px, size
     return fit, d_std, c_std
 
 
+def _fit_tracks(multi, views, tracks, cloud, cfg: VideoConfig, size_range, fits, progress):
+    """:func:`_fit_sized` of each track of ``multi``, those not in ``fits`` (when given) on
+    ``cfg.fit_threads`` threads (each fit is one track's alone: the same results in any
+    order), and ``fits`` updated with them."""
+    outline, edge_px = outline_config(cfg), _edge_px(cfg)
+    keys, todo = [], {}
+    for k, t in enumerate(multi):
+        key, parts = ("track", k), None
+        if fits is not None:
+            parts = outline_parts(t, views, tracks)
+            key = (t.members, tuple((v, *map(id, own), -1, *map(id, occ)) for v, own, occ in parts))
+        keys.append(key)
+        if fits is None or key not in fits:
+            todo[key] = (t, parts)
+
+    def fit(item):
+        t, parts = item
+        return _fit_sized(t, views, tracks, cloud, cfg, outline, edge_px, size_range, parts)
+
+    done = {}
+    n = cfg.fit_threads if cfg.fit_threads > 0 else len(os.sched_getaffinity(0))
+    with ThreadPoolExecutor(max(1, min(n, len(todo)))) as pool:
+        for k, (key, found) in enumerate(zip(todo, pool.map(fit, todo.values()), strict=True)):
+            done[key] = found
+            _tick(progress, "fruits", k + 1, len(todo))
+    if fits is not None:
+        # the parts kept alive with their fit: their ids stay theirs
+        fits.update({key: (found, todo[key][1]) for key, found in done.items()})
+    return [done[key] if key in done else fits[key][0] for key in keys]
+
+
 def measure_tracks(
     views: list[View],
     tracks: tuple[FruitTrack, ...],
@@ -567,19 +605,8 @@ def measure_tracks(
     multi = [t for t in tracks if t.multi_view]
     unsized = sum(t.n_views < cfg.min_views for t in multi)
     multi = [t for t in multi if t.n_views >= cfg.min_views]
-    outline, edge_px = outline_config(cfg), _edge_px(cfg)
-    for k, t in enumerate(multi):
-        key, parts = None, None
-        if fits is not None:
-            parts = outline_parts(t, views, tracks)
-            key = (t.members, tuple((v, *map(id, own), -1, *map(id, occ)) for v, own, occ in parts))
-        if key is not None and key in fits:
-            found = fits[key][0]
-        else:
-            found = _fit_sized(t, views, tracks, cloud, cfg, outline, edge_px, (lo, hi), parts)
-            if key is not None:
-                fits[key] = (found, parts)  # the parts kept alive: their ids stay theirs
-        _tick(progress, "fruits", k + 1, len(multi))
+    sized = _fit_tracks(multi, views, tracks, cloud, cfg, (lo, hi), fits, progress)
+    for t, found in zip(multi, sized, strict=True):
         if found is None:
             unsized += 1
             continue

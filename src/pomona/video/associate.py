@@ -220,13 +220,18 @@ def _discs(views: Sequence[View], point_obs, max_pixels: int = 400) -> list[list
         R = view.cam_from_world[:, :3]
         f = 0.5 * (intr.fx + intr.fy)
         row = []
+        shape = (intr.height, intr.width)
         for k, inst in enumerate(view.instances):
-            mask = inst.mask  # a CropInstance makes its full-frame mask anew at each read
-            crack = mask_outline(mask)
+            # the instance's box and a pixel round it: the full frame's cracks and pixels
+            window = _window((inst,), shape)
+            y0, x0 = window[:2]
+            mask = _paste((inst,), window)
+            crack = mask_outline(mask) + np.array([x0, y0])
             if len(crack) < 3:
                 continue
             (cx, cy), rad = cv2.minEnclosingCircle(crack.astype(np.float32))
             vv, uu = np.nonzero(mask)
+            vv, uu = vv + y0, uu + x0
             step = max(1, len(uu) // max_pixels)
             d = np.array([(cx - intr.cx) / intr.fx, (cy - intr.cy) / intr.fy, 1.0])
             ray = R.T @ (d / np.linalg.norm(d))
@@ -682,13 +687,36 @@ def outline_observations(
     out = []
     for vi, own, occluders in parts or outline_parts(track, views, tracks):
         view = views[vi]
-        mask = own[0].mask.copy()
-        for inst in own[1:]:
-            mask |= inst.mask
-        occ = np.zeros_like(mask)
-        for inst in occluders:
-            occ |= inst.mask
+        window = _window(own, (view.intrinsics.height, view.intrinsics.width))
+        mask = _paste(own, window)
+        occ = _paste(occluders, window)
         out.append(
-            OutlineObservation(view.cam_from_world, view.intrinsics, mask=mask, occluder=occ)
+            OutlineObservation(
+                view.cam_from_world, view.intrinsics, mask=mask, occluder=occ, origin=window[:2]
+            )
         )
+    return out
+
+
+def _window(instances, shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """``(y0, x0, y1, x1)``: the instances' boxes and a pixel round them, within the image."""
+    boxes = np.array([inst.box_xyxy for inst in instances])
+    x0, y0 = (int(v) - 1 for v in boxes[:, :2].min(axis=0))
+    x1, y1 = (int(v) + 1 for v in boxes[:, 2:].max(axis=0))
+    return max(y0, 0), max(x0, 0), min(y1, shape[0]), min(x1, shape[1])
+
+
+def _paste(instances, window: tuple[int, int, int, int]) -> np.ndarray:
+    """The union of the instances' masks within ``window`` (``(y0, x0, y1, x1)``)."""
+    y0, x0, y1, x1 = window
+    out = np.zeros((y1 - y0, x1 - x0), dtype=bool)
+    for inst in instances:
+        if isinstance(inst, CropInstance):
+            crop, (cy, cx) = inst.crop, inst.origin
+        else:
+            crop, (cy, cx) = inst.mask, (0, 0)
+        ay, ax = max(cy, y0), max(cx, x0)
+        by, bx = min(cy + crop.shape[0], y1), min(cx + crop.shape[1], x1)
+        if ay < by and ax < bx:
+            out[ay - y0 : by - y0, ax - x0 : bx - x0] |= crop[ay - cy : by - cy, ax - cx : bx - cx]
     return out

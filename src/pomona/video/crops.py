@@ -14,6 +14,7 @@ from functools import cached_property
 
 import numpy as np
 
+from pomona.errors import InputError
 from pomona.segment2d import Instance
 
 __all__ = ["CropInstance"]
@@ -45,6 +46,27 @@ class CropInstance:
         x0, y0, x1, y1 = (int(v) for v in inst.box_xyxy)
         crop = inst.mask[y0:y1, x0:x1].copy()
         return cls(crop, (y0, x0), inst.mask.shape, float(inst.score), label)
+
+    @classmethod
+    def from_crop(
+        cls,
+        crop: np.ndarray,
+        origin: tuple[int, int],
+        shape: tuple[int, int],
+        score: float,
+        label: str = "fruit",
+    ) -> CropInstance:
+        """The instance whose mask is ``crop`` ((h, w) bool, not empty) placed at ``origin``
+        ``(y0, x0)`` in an image of ``shape`` ``(H, W)``, cropped to its tight box (as
+        :meth:`from_mask` of that full-frame mask, without making it)."""
+        rows = np.flatnonzero(crop.any(axis=1))
+        cols = np.flatnonzero(crop.any(axis=0))
+        if rows.size == 0:
+            raise InputError("CropInstance.from_crop: the crop is empty")
+        y0, x0 = rows[0], cols[0]
+        tight = crop[y0 : rows[-1] + 1, x0 : cols[-1] + 1].copy()
+        oy, ox = origin
+        return cls(tight, (int(oy + y0), int(ox + x0)), tuple(shape), float(score), label)
 
     @property
     def mask(self) -> np.ndarray:

@@ -130,6 +130,11 @@ class OutlineConfig:
         numeric_jacobian: the spheroid's outline Jacobian by forward differences (eight passes
             over the outline) instead of the analytic one (one pass, about 3x faster): a check,
             the fits agree within the solver's own tolerance.
+        fit_views: a fruit seen in more views is fitted first on this many of them, spread by
+            the direction they see it from (the sphere, the spheroid's starting axes and their
+            ranking), and that fit then finished on all views (its reweighting rounds from
+            there, the uncertainty on all): a long video's fruit seen in 40-60 keyframes costs
+            about as much as one seen in this many. None: every stage on all views.
     """
 
     model: str = "spheroid"
@@ -158,6 +163,7 @@ class OutlineConfig:
     center_shape_std: float = 0.006
     mode_temperature: float = 0.005
     numeric_jacobian: bool = False
+    fit_views: int | None = None
 
     def __post_init__(self) -> None:
         lo, hi = self.diameter_range_m
@@ -171,6 +177,8 @@ class OutlineConfig:
             raise InputError("OutlineConfig: start_scale_px, loss_scale_px, limb_k must be > 0")
         if self.iterations < 1:
             raise InputError(f"OutlineConfig: iterations must be >= 1, got {self.iterations}")
+        if self.fit_views is not None and self.fit_views < max(self.min_views, 3):
+            raise InputError(f"OutlineConfig: fit_views must be None or >= 3, got {self.fit_views}")
         if self.bleed_px is not None and not self.bleed_px >= self.outside_px:
             raise InputError(
                 f"OutlineConfig: bleed_px must be None or >= outside_px ({self.outside_px}), "
@@ -191,6 +199,10 @@ class OutlineObservation:
         boundary_px: (N, 2) float64 outline pixels ``(u, v)`` (sub-pixel); None: from ``mask``.
         occluder: optional (H, W) bool, pixels known to lie in front of this fruit (nearer fruits'
             masks): the mask's cracks against them are no outline.
+        origin: ``(y0, x0)`` pixels when ``mask`` and ``occluder`` are a window of the image
+            (rows ``y0 ..``, columns ``x0 ..``; it must hold the mask's pixels and a pixel round
+            them, or reach the image border): the same outline as the full-frame masks, without
+            making them. None: ``mask`` is the whole image.
     """
 
     cam_from_world: np.ndarray
@@ -198,6 +210,7 @@ class OutlineObservation:
     mask: np.ndarray | None = None
     boundary_px: np.ndarray | None = None
     occluder: np.ndarray | None = None
+    origin: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -327,16 +340,30 @@ def _outline_px(obs: OutlineObservation, i: int, border_px: float) -> np.ndarray
         raise InputError(f"observation {i}: give a mask or boundary pixels")
     mask = np.asarray(obs.mask)
     shape = (intr.height, intr.width)
-    if mask.dtype != bool or mask.shape != shape:
+    if mask.dtype != bool or mask.ndim != 2:
         raise InputError(
             f"observation {i}: mask must be {shape} bool, got {mask.shape} {mask.dtype}"
         )
+    if obs.origin is None:
+        y0 = x0 = 0
+        if mask.shape != shape:
+            raise InputError(f"observation {i}: mask must be {shape} bool, got {mask.shape}")
+    else:
+        y0, x0 = (int(v) for v in obs.origin)
+        if min(y0, x0) < 0 or y0 + mask.shape[0] > shape[0] or x0 + mask.shape[1] > shape[1]:
+            raise InputError(
+                f"observation {i}: a mask window of {mask.shape} at origin {(y0, x0)} reaches "
+                f"past the {shape} image"
+            )
     if not mask.any():
         raise InputError(f"observation {i}: the mask is empty; leave this view out")
     occ = obs.occluder
-    if occ is not None and np.asarray(occ).shape != shape:
-        raise InputError(f"observation {i}: occluder must be {shape} bool like the mask")
-    return mask_outline(mask, occ)
+    if occ is not None and np.asarray(occ).shape != mask.shape:
+        raise InputError(f"observation {i}: occluder must be {mask.shape} bool like the mask")
+    px = mask_outline(mask, occ)
+    if y0 or x0:
+        px += (x0, y0)
+    return px
 
 
 def _view_rays(obs: OutlineObservation, i: int, border_px: float):
@@ -584,12 +611,49 @@ def fit_outline_sphere(
         )
     pts, psig = _check_points(points, point_sigma)
     data = _make_data([views[i] for i in keep], pts, psig)
+    spread = _spread_views(data, cfg.fit_views)
+    if spread is not None:
+        try:
+            sub = _make_data([views[keep[i]] for i in spread], pts, psig)
+            best, r_sphere = _fit_modes(sub, cfg, up)
+            model, x, _, sigma, mode_std = best
+            x, w, sigma = _irls(model, x, data, cfg, max(sigma, cfg.loss_scale_px))
+            _check_fit(model, x, w, data, cfg)
+            return _result((model, x, w, sigma, mode_std), data, keep, cfg, r_sphere)
+        except FitError as exc:
+            log.debug("fit on %d spread views failed (%s); fitting all views", len(spread), exc)
+    best, r_sphere = _fit_modes(data, cfg, up)
+    return _result(best, data, keep, cfg, sphere_radius=r_sphere)
+
+
+def _fit_modes(data: OutlineData, cfg: OutlineConfig, up: np.ndarray | None):
+    """The outline sphere and (for the spheroid model) the best spheroid mode: the fit
+    ``(model, x, weights, sigma, mode_std)`` and the outline sphere's radius."""
     best = (*_best_sphere(data, cfg), 0.0)
     x = best[1]
     used = _check_fit(*best[:3], data, cfg)
     if cfg.model == "spheroid" and len(used) >= cfg.spheroid_min_views:
         best = _best_spheroid(best, data, cfg, up)
-    return _result(best, data, keep, cfg, sphere_radius=float(x[3]))
+    return best, float(x[3])
+
+
+def _spread_views(data: OutlineData, n: int | None) -> list[int] | None:
+    """``n`` of the views spread by the direction they see the fruit from (farthest-point
+    sampling of their mean outline rays, from the view with the most outline pixels), in
+    view order; None when there are no more than ``n``."""
+    if n is None or data.n_views <= n:
+        return None
+    counts = np.bincount(data.view_of, minlength=data.n_views)
+    dirs = np.zeros((data.n_views, 3))
+    np.add.at(dirs, data.view_of, data.rays)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    chosen = [int(np.argmax(counts))]
+    near = dirs @ dirs[chosen[0]]
+    for _ in range(n - 1):
+        k = int(np.argmin(near))
+        chosen.append(k)
+        near = np.maximum(near, dirs @ dirs[k])
+    return sorted(set(chosen))
 
 
 def _best_sphere(data: OutlineData, cfg: OutlineConfig):

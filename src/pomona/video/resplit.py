@@ -86,22 +86,40 @@ def split_by_spheres(
             if proj is None:
                 continue
             inst = insts[vi][k]
-            mask = inst.mask  # a CropInstance makes its full-frame mask anew at each read
-            beyond = _beyond(mask, proj[0], proj[1] + cfg.pad_px)
+            crop, (y0, x0), shape = _crop_of(inst, (0, 0))
+            beyond = _beyond(crop, proj[0] - (x0, y0), proj[1] + cfg.pad_px)
             if not beyond.any():
                 continue
             pieces = _pieces(beyond, cfg.min_area_px)
-            kept = mask & ~beyond
+            kept = crop & ~beyond
             if not pieces or kept.sum() < cfg.min_area_px:
                 continue
-            insts[vi][k] = CropInstance.from_mask(kept, inst.score, inst.label)
-            extra[vi] += [CropInstance.from_mask(p, inst.score, inst.label) for p in pieces]
+            made = [
+                CropInstance.from_crop(m, (y0, x0), shape, inst.score, inst.label)
+                for m in (kept, *pieces)
+            ]
+            insts[vi][k] = made[0]
+            extra[vi] += made[1:]
             n_cut += 1
     out = [
         View(v.name, v.cam_from_world, v.intrinsics, tuple(insts[i] + extra[i]))
         for i, v in enumerate(views)
     ]
     return out, n_cut
+
+
+def _crop_of(inst, pad: tuple[int, int]):
+    """``(window, (y0, x0), (H, W))``: the instance's mask within its box widened by ``pad``
+    ``(rows, columns)`` pixels each side (within the image), the window's origin and the image's
+    size (a plain :class:`Instance`: its full mask at the origin)."""
+    if not isinstance(inst, CropInstance):
+        return inst.mask, (0, 0), inst.mask.shape
+    (oy, ox), (h, w), (H, W) = inst.origin, inst.crop.shape, inst.shape
+    y0, x0 = max(oy - pad[0], 0), max(ox - pad[1], 0)
+    y1, x1 = min(oy + h + pad[0], H), min(ox + w + pad[1], W)
+    window = np.zeros((y1 - y0, x1 - x0), dtype=bool)
+    window[oy - y0 : oy - y0 + h, ox - x0 : ox - x0 + w] = inst.crop
+    return window, (y0, x0), (H, W)
 
 
 def _beyond(mask: np.ndarray, uv: np.ndarray, reach: float) -> np.ndarray:
@@ -172,12 +190,16 @@ def split_by_circles(
     for v in views:
         insts: list[Instance | CropInstance] = []
         for inst in v.instances:
-            parts = split_instance(inst.mask, cfg, gen)
+            # the box and the 2 pixels round it split_instance crops to: its full-frame parts
+            window, origin, shape = _crop_of(inst, (2, 2))
+            parts = split_instance(window, cfg, gen)
             n_cut += len(parts) > 1
             if len(parts) == 1:
                 insts.append(inst)
             else:
-                insts += [CropInstance.from_mask(m, inst.score, inst.label) for m in parts]
+                insts += [
+                    CropInstance.from_crop(m, origin, shape, inst.score, inst.label) for m in parts
+                ]
         out.append(View(v.name, v.cam_from_world, v.intrinsics, tuple(insts)))
     return out, n_cut
 
