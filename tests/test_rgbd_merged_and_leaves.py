@@ -166,3 +166,46 @@ def test_a_leaf_in_front_of_a_fruit_is_not_a_fruit_of_its_own(agreement):
         assert sizes == [pytest.approx(0.070, abs=0.002)]
     else:  # without the colour check the leaf is a fruit too
         assert len(sizes) == 2
+
+
+def _painted(mask_colours, shape=(140, 220)):
+    img = np.zeros((*shape, 3), np.uint8)
+    img[:] = (50, 110, 40)
+    for m, c in mask_colours:
+        img[m] = c
+    return img
+
+
+def test_a_green_leaf_bit_leaves_the_mask_and_hides_its_edge():
+    from pomona.rgbd.leaf_trim import trim_green
+
+    fruit = _disc(100, 70, 30)
+    leaf = (((XX - 135) / 16.0) ** 2 + ((YY - 70) / 8.0) ** 2 <= 1) & ~fruit
+    kept, taken = trim_green(
+        fruit | leaf, _painted([(fruit, (185, 40, 35)), (leaf, (70, 140, 50))]), 8.0
+    )
+    assert _iou(kept, fruit) > 0.97 and _iou(taken, leaf) > 0.9
+
+
+def test_a_leaf_across_the_fruit_leaves_the_larger_piece():
+    from pomona.rgbd.leaf_trim import trim_green
+
+    fruit = _disc(100, 70, 30)
+    strip = fruit & (XX > 112) & (XX < 118)
+    kept, taken = trim_green(fruit, _painted([(fruit, (185, 40, 35)), (strip, (70, 140, 50))]), 8.0)
+    assert not (kept & (XX >= 118)).any() and np.count_nonzero(kept) > 0.6 * np.count_nonzero(fruit)
+    assert taken[strip].mean() > 0.7 and taken[fruit & (XX >= 118)].all()
+
+
+@pytest.mark.parametrize("case", ["specks", "green fruit"])
+def test_a_fruit_is_left_whole(case):
+    from pomona.rgbd.leaf_trim import trim_green
+
+    fruit = _disc(100, 70, 30)
+    if case == "specks":  # a yellow fruit, 3 % of its pixels greenish, one by one
+        specks = fruit & (np.random.default_rng(0).random(fruit.shape) < 0.03)
+        img = _painted([(fruit, (215, 190, 60)), (specks, (150, 190, 60))])
+    else:  # a green fruit (or a leaf): nothing to tell it by, so (almost) nothing is taken
+        img = _painted([(fruit, (90, 160, 60))])
+    kept, taken = trim_green(fruit, img, 8.0)
+    assert np.array_equal(kept | taken, fruit) and np.count_nonzero(taken) < 0.01 * fruit.sum()

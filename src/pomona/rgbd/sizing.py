@@ -31,6 +31,7 @@ from pomona.rgbd.candidate import Candidate
 from pomona.rgbd.estimate import FruitEstimate
 from pomona.rgbd.flatness import is_flat
 from pomona.rgbd.fusion import center_prior, size_fruit
+from pomona.rgbd.leaf_trim import trim_green
 from pomona.rgbd.outline import one_surface, outline_only, outline_reading, usable_silhouette
 from pomona.rgbd.population import shrink_to_population, state_disagreement, state_mask_edge
 from pomona.rgbd.sizing_config import SizingConfig
@@ -86,6 +87,12 @@ def measure_fruit_rgbd(
     depth_m = np.asarray(depth_m, dtype=float)
     if points is None:
         points = intrinsics.backproject(depth_m, mask)
+    if color is not None and cfg.leaf_green_a > 0:
+        # Leaf-green regions of the mask (a leaf in front of the fruit, a leaf bit beside it)
+        # hide the fruit: out of its outline, and their edge is no limb.
+        mask, leaf = trim_green(mask, color, cfg.leaf_green_a)
+        if leaf.any():
+            occupied = leaf if occupied is None else occupied | leaf
 
     sph = sphere if sphere is not None else sphere_reading(points, cfg, rng)
     sph = unbounded_sphere(sph, points, cfg)

@@ -106,6 +106,9 @@ class SizingConfig:
             measured sphere would show along the same rays, where that is at least
             ``flat_min_sigmas`` depth noises (a third of ``ransac_max_distance``): a leaf
             outlined as a fruit is flat (:func:`pomona.rgbd.flatness.is_flat`; 0: never).
+        leaf_green_a: with the colour image, the mask's leaf-green regions (a* under minus
+            this) leave it before the outline is fitted, as occluders
+            (:func:`pomona.rgbd.leaf_trim.trim_green`; 0: never).
         trim: which regions of the mask whose depth lies off the fruit's sphere leave it before
             the outline is fitted (:func:`pomona.rgbd.trim.trim_to_sphere`).
         silhouette: the outline fit's options (:class:`pomona.rgbd.silhouette.SilhouetteConfig`).
@@ -143,6 +146,7 @@ class SizingConfig:
     largest_width: bool = False
     minor_weight: float = 0.0
     flat_max_share: float = 0.0
+    leaf_green_a: float = 0.0
     flat_min_sigmas: float = 3.0
     trim: MaskTrim = field(default_factory=MaskTrim)
     silhouette: SilhouetteConfig = field(default_factory=SilhouetteConfig)
@@ -171,6 +175,7 @@ FIELD_SIZING = {
     "sphere_radius_rmse": 6.0,
     "mask_edge_px": 1.0,
     "flat_max_share": 0.4,
+    "leaf_green_a": 8.0,
 }
 FIELD_SILHOUETTE = {"snap_search_px": 4.0, "rim_tol_px": 1.5}
 
@@ -184,9 +189,11 @@ def field_sizing(base: SizingConfig | None = None) -> SizingConfig:
     oblate fruit at any orientation) and a sphere's radius on field depth trusted less
     (``sphere_radius_rmse``), and a mask edge left off the limb by less after the search
     (``mask_edge_px``, what is stated), and an outline whose depth is flat where a fruit of its
-    size would bulge left out (``flat_max_share``: a leaf the segmenter took). The defaults keep to masks that follow the colour edge
-    of fruit hanging stem up, as the ideal benchmark's segmenters give them: there the two-sided
-    search and the largest width each cost (benchmarks/DECISIONS.md)."""
+    size would bulge left out (``flat_max_share``: a leaf the segmenter took), and the mask's
+    leaf-green regions taken out of the outline as occluders (``leaf_green_a``). The defaults
+    keep to masks that follow the colour edge of fruit hanging stem up, as the ideal
+    benchmark's segmenters give them: there the two-sided search and the largest width each
+    cost (benchmarks/DECISIONS.md)."""
     cfg = base or SizingConfig()
     sil = replace(cfg.silhouette, **FIELD_SILHOUETTE)
     return replace(cfg, silhouette=sil, **FIELD_SIZING)
