@@ -9,6 +9,7 @@ from scipy import ndimage
 from pomona.pipelines.rgbd import RGBDConfig, process_frame
 from pomona.rgbd.frustum import frustum_points
 from pomona.rgbd.grow import GrowConfig
+from pomona.rgbd.neck import NeckSplitConfig
 from pomona.rgbd.separate import LeftoverConfig, SeparateConfig, split_by_spheres, trim_foreign
 from pomona.segment2d import Instance
 from spheres import CAM, render_spheres
@@ -47,9 +48,11 @@ def test_one_mask_over_two_touching_fruits_becomes_two():
     assert abs(centers[0] + 0.04) < 0.005 and abs(centers[1] - 0.04) < 0.005
     for f in res.fruits:
         assert abs(f.estimate.diameter - 0.08) < 0.004
-    # Without the sphere split the merged mask stays one fruit, unless the leftover pass finds
-    # the other one in what that fruit's trimmed mask left.
-    no_split, no_leftovers = SeparateConfig(sphere_split=False), LeftoverConfig(min_fraction=0)
+    # Without the sphere split (and the outline's neck split) the merged mask stays one fruit,
+    # unless the leftover pass finds the other one in what that fruit's trimmed mask left.
+    no_neck = NeckSplitConfig(enabled=False)
+    no_split = SeparateConfig(sphere_split=False, neck=no_neck)
+    no_leftovers = LeftoverConfig(min_fraction=0)
     assert len(_run(ids, depth, ids > 0, separate=no_split, leftovers=no_leftovers).fruits) == 1
     assert len(_run(ids, depth, ids > 0, separate=no_split).fruits) == 2
 
