@@ -134,7 +134,11 @@ class OutlineConfig:
             the direction they see it from (the sphere, the spheroid's starting axes and their
             ranking), and that fit then finished on all views (its reweighting rounds from
             there, the uncertainty on all): a long video's fruit seen in 40-60 keyframes costs
-            about as much as one seen in this many. None: every stage on all views.
+            about as much as one seen in this many. 20: on 120 keyframes at 1920x1080 with the
+            true masks the fits took half the CPU of fits on all views, with the same sizes
+            (median error 0.27 against 0.25 mm, RMSE without the worst two 0.56 against 0.57
+            mm; ``benchmarks/DECISIONS.md``); videos of up to 20 keyframes are fitted on all.
+            None: every stage on all views.
     """
 
     model: str = "spheroid"
@@ -163,7 +167,7 @@ class OutlineConfig:
     center_shape_std: float = 0.006
     mode_temperature: float = 0.005
     numeric_jacobian: bool = False
-    fit_views: int | None = None
+    fit_views: int | None = 20
 
     def __post_init__(self) -> None:
         lo, hi = self.diameter_range_m
