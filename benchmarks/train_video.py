@@ -6,10 +6,11 @@ trees of red and bicoloured apples (the benchmark's) and of all apple colours, c
 at 640x360 (the benchmark's) and 960x540, walked at 1.2-1.8 m. Each frame is learnt twice: the
 lossless PNG and the same frame decoded from the walk's ``video.mp4`` (the codec's artefacts the
 road's keyframes carry). The model: a colour-only Mask R-CNN (no depth trunk), ResNet-18 from
-scratch (no download), the small heads (a 128-channel pyramid); random 256-pixel crops, 2 a step,
-one torch thread by default (about 2.5 s a step on the shared 2-core machine).
+scratch (no download), the small heads (a 128-channel pyramid); 700 steps of 2 random 256-pixel
+crops on one torch thread: 2.5-7 s a step on the shared 2-core machine (51 min there, the 12 walks
+rendered in 13 more, 2026-12-21); the model is 129 MB, not in the repository.
 
-Run: .venv/bin/python benchmarks/train_video.py --out video_model [--iterations 1000] [--resume]
+Run: .venv/bin/python benchmarks/train_video.py --out video_model [--iterations 700] [--resume]
 """
 
 from __future__ import annotations
@@ -90,7 +91,7 @@ def decoded_samples(walk: Path, samples: list[TrainingSample]) -> list[TrainingS
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="folder of the model (model.pt) and the data")
-    ap.add_argument("--iterations", type=int, default=1000)
+    ap.add_argument("--iterations", type=int, default=700)
     ap.add_argument("--crop", type=int, default=256)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--resume", action="store_true", help="go on from OUT/model.pt")
