@@ -18,8 +18,9 @@ focal length off: ``bench_video_scale.py`` compares the two):
   K-means) segmenter, marker scale, association, each fruit's size from its outlines;
 * ``road (Mask R-CNN)`` (with ``--weights``): the road with a trained colour-only Mask R-CNN
   (``benchmarks/train_video.py``: walks of seeds 3000-3011) as its segmenter
-  (``pomona video --segmenter maskrcnn --weights MODEL``), and its inference time per keyframe on
-  one torch thread;
+  (``pomona video --segmenter maskrcnn --weights MODEL``) at its default least score 0.5 (0.3 and
+  0.7 on the validation videos: DECISIONS.md), and its inference time per keyframe on one torch
+  thread;
 * ``road, true masks``: the same with the true instance masks (the 3D stages alone);
 * ``every 4th frame``: the paper's frame choice (``--every``) with the true masks;
 * ``paper RANSAC``: Apple3D's sizing: OpenCV SGBM dense points of the true masks fused over the

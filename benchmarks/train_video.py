@@ -1,7 +1,7 @@
 """Train the colour-only Mask R-CNN the video road's ``bench_video.py --rows maskrcnn`` uses.
 
 The training set: 12 ``pomona synth video`` walks (seeds 3000-3011, none of the benchmark's 1, 2,
-101, 102), each 6 s at 5 fps (30 frames: every 6th frame of the benchmark's 30 fps walk), of
+101, 102), each 6 s at 5 fps (30 frames, as every 6th frame of a 30 fps walk), of
 trees of red and bicoloured apples (the benchmark's) and of all apple colours, cloudy and sunny,
 at 640x360 (the benchmark's) and 960x540, walked at 1.2-1.8 m. Each frame is learnt twice: the
 lossless PNG and the same frame decoded from the walk's ``video.mp4`` (the codec's artefacts the
