@@ -15,10 +15,11 @@ def register(subparsers) -> None:
             "'pomona train [maskrcnn] DATA...': train the RGB-D feature-fusion Mask R-CNN (depth "
             "as a jet colormap) on labelled "
             "images: pomona RGB-D sequence folders with instances/ (as 'pomona synth rgbd' "
-            "writes) and/or COCO instance .json files (images beside them, depth optional in "
-            "depth/). Writes OUT/model.pt (atomically, every --checkpoint-every iterations); "
-            "--resume goes on from it. Use it with 'pomona rgbd --segmenter maskrcnn --weights "
-            "OUT/model.pt'. 'pomona train pointnet DATA...': train the learned 3D stage "
+            "writes), video folders with frames/ and instances/ (as 'pomona synth video' "
+            "writes; colour only, so with --no-depth) and/or COCO instance .json files (images "
+            "beside them, depth optional in depth/). Writes OUT/model.pt (atomically, every "
+            "--checkpoint-every iterations); --resume goes on from it. Use it with 'pomona rgbd "
+            "--segmenter maskrcnn --weights OUT/model.pt' (or 'pomona video ...'). 'pomona train pointnet DATA...': train the learned 3D stage "
             "(F-PointNet; --variant improved: after the OPTICS split, with PointFusion image "
             "features) on the same data (COCO frames need depth/ and their camera), validating "
             "as it goes; writes OUT/pointnet.pt; use it with 'pomona rgbd --pointnet "
@@ -29,7 +30,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "data",
         nargs="+",
-        help="'maskrcnn' (the default) or 'pointnet', then sequence folders and/or COCO .json files",
+        help="'maskrcnn' (the default) or 'pointnet', then sequence or video folders and/or COCO "
+        ".json files",
     )
     p.add_argument("--out", required=True, help="output folder (model.pt or pointnet.pt)")
     p.add_argument(
