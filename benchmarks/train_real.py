@@ -20,7 +20,8 @@ import time
 from pathlib import Path
 
 from pomona.segment2d.maskrcnn import SMALL_HEADS, MaskRCNNConfig
-from pomona.segment2d.train import TrainConfig, load_samples, train_maskrcnn
+from pomona.segment2d.train import TrainConfig, load_samples
+from train_progress import train_printing
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "applebbch81-val"
 # The same as `pomona train --backbone resnet18 --no-depth --small-heads`.
@@ -69,17 +70,7 @@ def main() -> None:
         threads=args.threads,
     )
 
-    def progress(done: int, total: int, losses: dict) -> None:
-        if done % 50 == 0 or done == total:
-            print(
-                f"{done:5d}/{total} {time.perf_counter() - t0:6.0f} s  loss {losses['loss']:.3f}",
-                flush=True,
-            )
-
-    path = train_maskrcnn(
-        samples, out, model_config=MODEL, config=cfg, resume=args.resume, progress=progress
-    )
-    print(f"model in {path} (total {time.perf_counter() - t0:.0f} s)")
+    train_printing(samples, out, MODEL, cfg, resume=args.resume, t0=t0)
 
 
 if __name__ == "__main__":

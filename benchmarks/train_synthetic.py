@@ -18,8 +18,9 @@ import time
 from pathlib import Path
 
 from pomona.segment2d.maskrcnn import MaskRCNNConfig
-from pomona.segment2d.train import TrainConfig, load_samples, train_maskrcnn
+from pomona.segment2d.train import TrainConfig, load_samples
 from pomona.synth.dataset import RGBDDatasetSpec, write_rgbd_dataset
+from train_progress import train_printing
 
 KINDS = [
     ("k-apple-c", {"sensor": "kinect_v2", "cultivars": ("red", "bicolor"), "lighting": "cloudy"}),
@@ -60,17 +61,7 @@ def main() -> None:
         iterations=args.iterations, batch=2, crop=256, lr=0.01, warmup=50, checkpoint_every=50
     )
 
-    def progress(done: int, total: int, losses: dict) -> None:
-        if done % 50 == 0 or done == total:
-            print(
-                f"{done:5d}/{total} {time.perf_counter() - t0:6.0f} s  loss {losses['loss']:.3f}",
-                flush=True,
-            )
-
-    path = train_maskrcnn(
-        samples, out, model_config=MODEL, config=cfg, resume=args.resume, progress=progress
-    )
-    print(f"model in {path} (total {time.perf_counter() - t0:.0f} s)")
+    train_printing(samples, out, MODEL, cfg, resume=args.resume, t0=t0)
 
 
 if __name__ == "__main__":

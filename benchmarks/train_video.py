@@ -22,8 +22,9 @@ from pathlib import Path
 import cv2
 
 from pomona.segment2d.maskrcnn import SMALL_HEADS, MaskRCNNConfig
-from pomona.segment2d.train import TrainConfig, TrainingSample, train_maskrcnn, video_samples
+from pomona.segment2d.train import TrainConfig, TrainingSample, video_samples
 from pomona.synth.video import VideoSpec, write_video_dataset
+from train_progress import train_printing
 
 RB = ("red", "bicolor")
 ALL = ("red", "green", "yellow", "bicolor")
@@ -113,17 +114,7 @@ def main() -> None:
         threads=args.threads,
     )
 
-    def progress(done: int, total: int, losses: dict) -> None:
-        if done % 25 == 0 or done == total:
-            print(
-                f"{done:5d}/{total} {time.perf_counter() - t0:6.0f} s  loss {losses['loss']:.3f}",
-                flush=True,
-            )
-
-    path = train_maskrcnn(
-        samples, out, model_config=MODEL, config=cfg, resume=args.resume, progress=progress
-    )
-    print(f"model in {path} (total {time.perf_counter() - t0:.0f} s)")
+    train_printing(samples, out, MODEL, cfg, resume=args.resume, t0=t0, every=25)
 
 
 if __name__ == "__main__":
