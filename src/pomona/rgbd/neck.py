@@ -110,6 +110,24 @@ def neck_split(mask: np.ndarray, cfg: NeckSplitConfig | None = None) -> list[np.
     cfg = cfg or NeckSplitConfig()
     if not cfg.enabled or np.count_nonzero(mask) < 20:
         return [mask]
+    ys, xs = np.nonzero(mask)
+    pad = int(np.ceil(cfg.rim_margin_px)) + 3
+    y0, x0 = max(int(ys.min()) - pad, 0), max(int(xs.min()) - pad, 0)
+    y1 = min(int(ys.max()) + pad + 1, mask.shape[0])
+    x1 = min(int(xs.max()) + pad + 1, mask.shape[1])
+    parts = _split_window(mask[y0:y1, x0:x1], cfg)
+    if len(parts) == 1:
+        return [mask]
+    out = []
+    for p in parts:
+        full = np.zeros_like(mask)
+        full[y0:y1, x0:x1] = p
+        out.append(full)
+    return out
+
+
+def _split_window(mask: np.ndarray, cfg: NeckSplitConfig) -> list[np.ndarray]:
+    """:func:`neck_split` on the window of the image around the mask (the same masks, in it)."""
     m8 = np.ascontiguousarray(mask, np.uint8)
     dt = cv2.distanceTransform(np.pad(m8, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
     least = max(cfg.min_lobe_px, cfg.min_lobe * float(dt.max()))
