@@ -31,6 +31,19 @@ def trim_green(
     none = np.zeros_like(mask, dtype=bool)
     if green_a <= 0 or not mask.any():
         return mask, none
+    ys, xs = np.nonzero(mask)
+    y0, x0 = max(int(ys.min()) - 2, 0), max(int(xs.min()) - 2, 0)
+    y1, x1 = min(int(ys.max()) + 3, mask.shape[0]), min(int(xs.max()) + 3, mask.shape[1])
+    kept = _kept(mask[y0:y1, x0:x1], color[y0:y1, x0:x1], green_a)
+    if kept is None:
+        return mask, none
+    out = none.copy()
+    out[y0:y1, x0:x1] = kept
+    return out, mask & ~out
+
+
+def _kept(mask: np.ndarray, color: np.ndarray, green_a: float) -> np.ndarray | None:
+    """The part of ``mask`` :func:`trim_green` keeps, in the window given; None: no trim."""
     lab = cv2.cvtColor(np.ascontiguousarray(color, dtype=np.uint8), cv2.COLOR_RGB2Lab)
     # a*, smoothed over the mask's own pixels (the background beside its edge left out).
     inside = mask.astype(np.float32)
@@ -38,12 +51,12 @@ def trim_green(
     a = a_sum / np.maximum(cv2.blur(inside, (3, 3)), 1e-6)
     green = ndimage.binary_opening(mask & (a < -green_a), structure=np.ones((3, 3), bool))
     if not green.any():
-        return mask, none
+        return None
     lab_cc, n = ndimage.label(mask & ~green)
     if n == 0:
-        return mask, none
+        return None
     sizes = np.bincount(lab_cc.ravel())[1:]
     kept = ndimage.binary_fill_holes(lab_cc == 1 + int(np.argmax(sizes))) & mask
     if np.count_nonzero(kept) < _KEEP_AT_LEAST * np.count_nonzero(mask):
-        return mask, none
-    return kept, mask & ~kept
+        return None
+    return kept
