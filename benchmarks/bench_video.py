@@ -197,12 +197,33 @@ def _fmt(m, wall: float | None) -> str:
     )
 
 
+def _hold(runs: Path):
+    """An exclusive lock on the runs folder (held while the process lives), or None when another
+    process holds it: two benchmarks writing the same run folders would mix their outputs."""
+    import fcntl
+
+    runs.mkdir(parents=True, exist_ok=True)
+    f = open(runs / ".lock", "w")  # noqa: SIM115 (held open for the process's life)
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        return None
+    return f
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--set", choices=["validation", "heldout", "both"], default="both")
     ap.add_argument("--seconds", type=float, default=6.0)
     ap.add_argument("--resolution", default="640x360")
     ap.add_argument("--work", default="/tmp/pomona-bench-video")
+    ap.add_argument(
+        "--runs",
+        default=None,
+        help="folder of the rows' run outputs, reused by later runs whose inputs and settings are "
+        "unchanged (default WORK/runs); one benchmark at a time may use it",
+    )
     ap.add_argument("--skip-baseline", action="store_true")
     ap.add_argument(
         "--rows",
@@ -226,6 +247,13 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("the maskrcnn row needs --weights MODEL (benchmarks/train_video.py makes one)")
     w, h = (int(v) for v in args.resolution.lower().split("x"))
     work = Path(args.work)
+    runs = Path(args.runs) if args.runs else work / "runs"
+    lock = _hold(runs)
+    if lock is None:
+        print(
+            f"another bench_video.py run is using {runs}; give this one --runs DIR", file=sys.stderr
+        )
+        return 2
     sets = list(SETS) if args.set == "both" else [args.set]
     print(f"video road benchmark: {args.seconds:g} s at 30 fps, {w}x{h}; work {work}")
     for name in sets:
@@ -260,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
             elif args.weights is None:
                 del rows["road (Mask R-CNN)"]
             for row, (cfg, intrinsics) in rows.items():
-                out = work / "runs" / f"{video.name}_{_slug(row)}"
+                out = runs / f"{video.name}_{_slug(row)}"
                 m, res, wall = run_row(video, out, cfg, intrinsics)
                 pooled.setdefault(row, []).append(m)
                 if row == "road, true masks":
