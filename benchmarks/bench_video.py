@@ -1,7 +1,7 @@
 """The video road on generated phone videos: counts, sizes, scale, calibration, time per stage.
 
 Run: ``.venv/bin/python benchmarks/bench_video.py [--set validation|heldout|both] [--seconds 6]
-[--resolution 640x360] [--work DIR] [--skip-baseline] [--weights MODEL [--min-score S]]``
+[--resolution 640x360] [--work DIR] [--runs DIR] [--skip-baseline] [--weights MODEL [--min-score S]]``
 
 Videos: ``pomona synth video`` walks (30 fps, a 90-degree arc at 1.5 m with hand wobble, roll,
 shake and motion-blurred frames; ArUco boards of 100 mm markers in front of the canopy; touching
