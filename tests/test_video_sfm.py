@@ -12,7 +12,7 @@ from pomona.errors import FitError, InputError
 from pomona.synth.views import ViewsSpec, write_views_dataset
 from pomona.video.sfm import Reconstruction, SfmConfig, load_reconstruction, reconstruct
 
-pytest.importorskip("pycolmap")
+pycolmap = pytest.importorskip("pycolmap")
 
 SPEC = ViewsSpec(
     frames=10, seed=0, resolution=(640, 360), arc_deg=40, n_fruits=20, n_leaves=400, n_markers=3
@@ -118,6 +118,28 @@ def test_save_load_round_trip(rec_known_k, tmp_path):
         np.testing.assert_array_equal(
             back.project(rec.names[3], rec.points), rec.project(rec.names[3], rec.points)
         )
+
+
+@pytest.mark.slow
+def test_rerun_gives_the_same_model(views, rec_known_k, tmp_path):
+    """The same images and settings give the same model bit for bit: the images are numbered
+    in name order (not in the order their features finish) and the mapper is seeded."""
+    root, names, _, intr = views
+    first, work, _ = rec_known_k
+    again = reconstruct(root / "images", names, tmp_path, intrinsics=intr)
+    for w in (work, tmp_path):
+        db = pycolmap.Database.open(str(w / "database.db"))
+        try:
+            ids = {im.name: im.image_id for im in db.read_all_images()}
+        finally:
+            db.close()
+        assert [ids[n] for n in sorted(names)] == list(range(1, len(names) + 1))
+    assert again.names == first.names and again.intrinsics == first.intrinsics
+    for n in first.names:
+        np.testing.assert_array_equal(again.cam_from_world[n], first.cam_from_world[n])
+        np.testing.assert_array_equal(again.observations[n], first.observations[n])
+        np.testing.assert_array_equal(again.point_index[n], first.point_index[n])
+    np.testing.assert_array_equal(again.points, first.points)
 
 
 def _saved(rec, d):

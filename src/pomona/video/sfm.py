@@ -46,6 +46,7 @@ _MODELS = ("auto", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 # Where each model's distortion parameters go among OpenCV's (k1, k2, p1, p2, k3).
 _DIST_SLOTS = {"PINHOLE": (), "SIMPLE_RADIAL": (0,), "RADIAL": (0, 1), "OPENCV": (0, 1, 2, 3)}
 _MODEL_FORMAT = "pomona-sfm-model"
+_NEVER = 2**31 - 1  # residuals from which COLMAP's bundle adjustment goes multi-threaded
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,13 @@ class SfmConfig:
         refine_focal_length: with given intrinsics, let bundle adjustment refine the focal length
             (and the distortion of a model with any); without intrinsics both are always refined.
         threads: CPU threads (-1: all).
+        deterministic: bundle adjustment on one thread, so that the same images and settings
+            give the same model bit for bit (with the images numbered in name order, the rest
+            of the orientation already does). Ceres on several threads adds the threads' sums
+            in the order they finish: the poses differ in the last digits from run to run,
+            and the mapper's later choices (points kept, images registered) with them. False:
+            bundle adjustment of large models (COLMAP's 50,000 residuals and up) on
+            ``threads`` threads, faster on more cores, not repeatable.
         min_registered_images: a model with fewer registered images is a failure.
         min_matches: verified matches an image pair needs to be used by the mapper.
         seed: random seed of COLMAP's RANSAC and mapper.
@@ -93,6 +101,7 @@ class SfmConfig:
     camera_model: str = "auto"
     refine_focal_length: bool = False
     threads: int = -1
+    deterministic: bool = True
     min_registered_images: int = 3
     min_matches: int = 15
     seed: int = 0
@@ -448,6 +457,16 @@ def _extract(pycolmap, db, image_dir, names, work, intrinsics, config, masks) ->
     ext.max_image_size = config.max_image_size
     ext.sift.max_num_features = config.max_features
     ext.sift.peak_threshold = config.peak_threshold
+    # The extractor writes a new image into the database when its features are done, so the
+    # ids would follow the threads' finishing order; imported first, they follow the names.
+    pycolmap.Database.open(str(db)).close()
+    pycolmap.import_images(
+        db,
+        image_dir,
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        image_names=list(names),
+        options=reader,
+    )
     pycolmap.extract_features(
         db,
         image_dir,
@@ -494,6 +513,8 @@ def _map(pycolmap, db, image_dir, names, work, intrinsics, config) -> dict:
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = config.threads
     opts.random_seed = config.seed
+    if config.deterministic:
+        opts.ba_min_num_residuals_for_cpu_multi_threading = _NEVER
     opts.min_num_matches = config.min_matches
     opts.min_model_size = config.min_registered_images
     opts.image_names = list(names)
