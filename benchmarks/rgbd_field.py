@@ -45,6 +45,7 @@ from pomona.eval.baselines import (
 from pomona.pipelines import rgbd as road
 from pomona.pipelines.tracking import track_records
 from pomona.rgbd.sizing_config import field_sizing
+from pomona.rgbd.track import TrackOptions, track_profile
 from pomona.segment2d import Instance
 from pomona.synth.realism import (
     ARTEFACTS,
@@ -176,10 +177,12 @@ def run_sequence(
     config,
     baselines: bool = True,
     seg_out: list | None = None,
+    track_options: TrackOptions | None = None,
 ) -> list[dict]:
-    """One row per (frame, fruit) sized: truth, pomona (frame and fused), the baselines (NaN
-    without ``baselines``). With ``seg_out``, the road also runs each frame with its own
-    segmenter (``config.segmenter``) and appends a :class:`rgbd_field_detect.SegFrame`."""
+    """One row per (frame, fruit) sized: truth, pomona (frame and fused with
+    ``track_options``), the baselines (NaN without ``baselines``). With ``seg_out``, the road
+    also runs each frame with its own segmenter (``config.segmenter``) and appends a
+    :class:`rgbd_field_detect.SegFrame`."""
     rows, results, depths = [], [], []
     rng = np.random.default_rng(seq[4] + cache.seed_offset + 3)
     for i in range(frames):
@@ -214,7 +217,7 @@ def run_sequence(
                 "ransac": _safe(ransac_sphere_diameter, m, sf.depth_m, sf.intrinsics, rng=i)
                 if baselines else 0.0,
             })  # fmt: skip
-    _fuse(rows, results, depths)
+    _fuse(rows, results, depths, track_options)
     return rows
 
 
@@ -228,10 +231,10 @@ def _owners(res, masks: list[np.ndarray]) -> dict[int, int]:
     return out
 
 
-def _fuse(rows: list[dict], results: list, depths: list) -> None:
+def _fuse(rows: list[dict], results: list, depths: list, options: TrackOptions | None) -> None:
     """Each row's fused diameter and std: its record's track's, as ``pomona rgbd`` gives it."""
     recs = [(f"f{k}", road.fruit_records(r)) for k, r in enumerate(results)]
-    tracked = track_records(recs)
+    tracked = track_records(recs, options)
     per_frame = [
         tracked.refind(k, d, intr, results[k].depth_noise) for k, (d, intr) in enumerate(depths)
     ]
@@ -309,12 +312,16 @@ def run_level(
     n_seqs=None,
     baselines=True,
     seg_out: list | None = None,
+    track_options: TrackOptions | None = None,
 ):
     """(per-frame rows, fruit-level rows) of the first ``n_seqs`` sequences (all) at
-    ``variant``, ``frames`` frames each (all); ``seg_out``: see :func:`run_sequence`."""
+    ``variant``, ``frames`` frames each (all); ``seg_out``, ``track_options``: see
+    :func:`run_sequence`."""
     rows = []
     for seq in SEQS[:n_seqs]:
-        rows += run_sequence(cache, seq, variant, frames or seq[5], config, baselines, seg_out)
+        rows += run_sequence(
+            cache, seq, variant, frames or seq[5], config, baselines, seg_out, track_options
+        )
     return rows, _fruit_level(rows)
 
 
@@ -342,7 +349,7 @@ def print_by_visible(name: str, rows) -> None:
         print(f"| {name:<6} | {label:<8} | {t['pomona'].n:4d} | {cells} | {zr:5.2f} |")
 
 
-def print_segmenter(frames: list, sizing: str) -> None:
+def print_segmenter(frames: list, sizing: str, track_options: TrackOptions | None = None) -> None:
     """The road with its own colour segmenter on the field frames (:mod:`rgbd_field_detect`)."""
     print()
     print(
@@ -350,7 +357,7 @@ def print_segmenter(frames: list, sizing: str) -> None:
         "detections matched to the true fruits (IoU >= 0.5): diameter error of the matched, mm"
     )
     print(SEG_HEAD)
-    out = score_segmenter(frames)
+    out = score_segmenter(frames, track_options)
     for mode, label in (("frame", "each frame"), ("fused", "fused (tracked)")):
         print(
             fmt_segmenter(f"field, pomona, colour segmenter, --sizing {sizing}, {label}", out[mode])
@@ -361,7 +368,8 @@ def main_field(
     seed_offset: int, ablation: bool, quick: bool = False, sizing: str = "field"
 ) -> None:
     """Print the field benchmark's tables (``quick``: one frame of the first sequence; ``sizing``:
-    "field", the road's sizing options for field masks (:func:`field_sizing`), or "default")."""
+    "field", the road's sizing options for field masks (:func:`field_sizing`) and its tracking
+    (:func:`pomona.rgbd.track.field_tracking`), or "default")."""
     global SEQS
     if quick:
         SEQS = [(*SEQS[0][:5], 1)]
@@ -369,13 +377,15 @@ def main_field(
     config = road.RGBDConfig()
     if sizing == "field":
         config = replace(config, sizing=field_sizing(config.sizing))
+    track = track_profile("field" if sizing == "field" else "ideal")
     cache = Cache(seed_offset)
     print(f"field sizing benchmark, seeds {[s[4] + seed_offset for s in SEQS]} "
           f"(offset {seed_offset}), {sum(s[5] for s in SEQS)} frames per level, "
           f"sizing options: {sizing}")  # fmt: skip
     levels, seg_frames = {}, []
     for v in (IDEAL, FIELD_V):
-        levels[v.name] = run_level(cache, v, config, seg_out=seg_frames if v is FIELD_V else None)
+        seg_out = seg_frames if v is FIELD_V else None
+        levels[v.name] = run_level(cache, v, config, seg_out=seg_out, track_options=track)
         print(f"  {v.name}: {time.perf_counter() - t0:.0f} s")
     print()
     print("Diameter error, mm (n: fruits every method sized; z: error / pomona's stated std):")
@@ -389,7 +399,7 @@ def main_field(
     print("|---|---|---|---|---|---|---|")
     for name, (rows, _f) in levels.items():
         print_by_visible(name, rows)
-    print_segmenter(seg_frames, sizing)
+    print_segmenter(seg_frames, sizing, track)
     if ablation:
         print()
         print(
@@ -401,7 +411,9 @@ def main_field(
         print("|" + "---|" * 10)
         for v in [IDEAL, FIELD_V, *ablation_variants()]:
             nf = min(2, SEQS[0][5])
-            rows, fruits = run_level(cache, v, config, frames=nf, n_seqs=2, baselines=False)
+            rows, fruits = run_level(
+                cache, v, config, frames=nf, n_seqs=2, baselines=False, track_options=track
+            )
             pa, pb = table(rows)["pomona"], table(fruits)["pomona"]
             print(
                 f"| {v.name} | {pa.n} | {pa.mae_mm:.2f} | {pa.bias_mm:+.2f} | {pa.z_rms:.2f} | "

@@ -120,13 +120,14 @@ def score_frame(det: Detections, ids: np.ndarray, fruits, depth: np.ndarray) -> 
 KEYS = ("n_det", "tp", "n_true", "leaf", "merged", "missed", "no_depth")
 
 
-def _track(frames: list[SegFrame]) -> list[list]:
-    """Each frame's records as ``pomona rgbd`` writes a sequence (tracked over its frames)."""
+def _track(frames: list[SegFrame], options=None) -> list[list]:
+    """Each frame's records as ``pomona rgbd`` writes a sequence (tracked over its frames with
+    ``options``, :class:`pomona.rgbd.track.TrackOptions`)."""
     from pomona.pipelines import rgbd as road
     from pomona.pipelines.tracking import track_records
 
     recs = [(f"f{k}", road.fruit_records(f.result)) for k, f in enumerate(frames)]
-    tracked = track_records(recs)
+    tracked = track_records(recs, options)
     return [
         tracked.refind(k, f.depth, f.intrinsics, f.result.depth_noise) for k, f in enumerate(frames)
     ]
@@ -150,15 +151,15 @@ def _summary(scores: list[dict], fruit_level: list[tuple] | None = None) -> dict
     }
 
 
-def score_segmenter(frames: list[SegFrame]) -> dict[str, dict]:
+def score_segmenter(frames: list[SegFrame], track_options=None) -> dict[str, dict]:
     """``{"frame": ..., "fused": ...}`` summaries of the frames (grouped by sequence, in order):
-    each frame alone, and the sequence's tracked records."""
+    each frame alone, and the sequence's tracked records (tracked with ``track_options``)."""
     per, fused, best = [], [], {}
     by_seq: dict[str, list[SegFrame]] = {}
     for f in frames:
         by_seq.setdefault(f.seq, []).append(f)
     for seq, group in by_seq.items():
-        tracked = _track(group)
+        tracked = _track(group, track_options)
         for f, recs in zip(group, tracked, strict=True):
             own = frame_detections(f.result)
             per.append(score_frame(own, f.ids, f.fruits, f.depth))

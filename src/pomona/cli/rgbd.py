@@ -112,7 +112,8 @@ def _road_options(p) -> None:
         "and fruit hanging stem up, as on the simulator's renders; field for a real sensor's "
         "frames: the mask's edge searched on both sides for the colour edge, the outline's rim "
         "by consensus (leaf bits, missed shaded sides left out), the diameter as the outline's "
-        "largest width (fruit at any angle); see README",
+        "largest width (fruit at any angle), and a track's views taken as sharing more of their "
+        "errors (its fused uncertainty wider); see README",
     )
     p.add_argument(
         "--mask-edge-px",
@@ -347,6 +348,7 @@ def run(args: argparse.Namespace) -> int:
     from pomona.cli import opencv_single_thread
     from pomona.errors import InputError
     from pomona.pipelines.sequence import run_sequence
+    from pomona.rgbd.track import track_profile
 
     opencv_single_thread()
     config = build_config(args)
@@ -372,7 +374,7 @@ def run(args: argparse.Namespace) -> int:
             rng_seed=args.seed,
             jobs=args.jobs,
             title=f"pomona: fruits in {label}",
-            track=not args.no_track,
+            track=False if args.no_track else track_profile(args.sizing),
         )
     finally:
         if bar is not None:

@@ -13,10 +13,10 @@ than about a diameter, so that a registered centre is matched without doubt.
 * :func:`track_fruits`: every frame registered to the ones just before it, matched fruits joined
   into tracks (one fruit per frame at most). Each track's diameter is the inverse-variance mean
   of its views (views more than ``OUTLIER_SIGMAS`` off left out; its uncertainty that of views
-  whose errors are partly shared, ``VIEW_CORRELATION``, and wider where they scatter more than
-  they state), its centre the information-weighted mean of the views' centres in the group's
-  first frame; each frame's pose, chained from the registrations, is fitted again to the fused
-  centres of all its fruits (``POSE_ROUNDS``). The fused values are returned in each frame's own
+  whose errors are partly shared, ``TrackOptions.view_correlation``, and wider where they
+  scatter more than they state), its centre the information-weighted mean of the views'
+  centres in the group's first frame; each frame's pose, chained from the registrations, is
+  fitted again to the fused centres of all its fruits (``POSE_ROUNDS``). The fused values are returned in each frame's own
   camera frame.
 * :func:`refind_fruits`: a tracked fruit that a frame's segmenter missed (hidden behind leaves,
   merged into a neighbour's mask) is found again there, where the frame's depth lies on the
@@ -30,7 +30,8 @@ Units: metres; camera frames (OpenCV).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import numbers
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -41,12 +42,8 @@ from pomona.unionfind import UnionFind
 # A view's diameter more than this many standard uncertainties (its own and the others' mean's)
 # off the track's weighted mean is left out of it.
 OUTLIER_SIGMAS = 3.0
-# The views' diameter errors are correlated this much (a fruit's shape, its cultivar's colour at
-# the mask's edge): n views' mean is uncertain by (1 + rho (n - 1)) / sum(1 / s^2) in variance.
-# 0-0.3 tried on the benchmark and the validation set, colour and true masks: 0.2 puts 93-99 %
-# of the fused errors within twice their stated uncertainty (0: 88-94 %). The centres' covariance
-# is widened alike (and along each camera's axis kept at least the frame's own: with neither,
-# 71-77 % of the range errors fell within twice their stated uncertainty, with both 92-97 %).
+# The views' diameter errors are correlated this much by default (a fruit's shape, its cultivar's
+# colour at the mask's edge): :attr:`TrackOptions.view_correlation`.
 VIEW_CORRELATION = 0.2
 # Candidate pairs (fruits of similar size) the registration weighs at most: the consistency
 # graph is quadratic in them (1,000: 8 MB, a few ms).
@@ -130,6 +127,15 @@ class TrackOptions:
             limits (on the benchmark and the validation set: a tolerance of 10-25 mm, 20-30
             pixels, a fraction of 0.05-0.15 change F1 by under 0.01; at most half the pixels
             held by the frame's fruits rather than 0.3: one merged fruit in a hundred found).
+        view_correlation: the correlation of a fruit's views' errors, in [0, 1): a track of n
+            views is uncertain by ``(1 + view_correlation (n - 1))`` times the inverse-variance
+            mean's variance, in its diameter and its centre (1 / n of it shared by every view:
+            n views never make it surer than ``view_correlation`` times one view's variance).
+            Views share the errors of what they do not see anew: a fruit's shape and its
+            colour at the mask's edge on the simulator's ideal sensor (0-0.3 tried on the
+            benchmark and the validation set, colour and true masks: 0.2 puts 93-99 % of the
+            fused errors within twice their stated uncertainty, 0: 88-94 %), and on a field
+            sensor also the range's bias and the segmenter's edge (:func:`field_tracking`).
     """
 
     window: int = 5
@@ -145,8 +151,15 @@ class TrackOptions:
     refind_min_pixels: int = 30
     refind_min_fraction: float = 0.1
     refind_max_claimed: float = 0.5
+    view_correlation: float = VIEW_CORRELATION
 
     def __post_init__(self) -> None:
+        rho = self.view_correlation
+        if isinstance(rho, bool) or not isinstance(rho, numbers.Real) or not 0 <= rho < 1:
+            raise InputError(
+                f"view_correlation must be a number in [0, 1) (the correlation of a fruit's views'"
+                f" errors), got {rho!r}"
+            )
         if int(self.window) != self.window or self.window < 1:
             raise InputError(f"window must be a positive whole number, got {self.window!r}")
         if int(self.refind_min_frames) != self.refind_min_frames or self.refind_min_frames < 2:
@@ -169,6 +182,36 @@ class TrackOptions:
         for k in ("min_shared", "refind_min_fraction", "refind_max_claimed"):
             if not 0 <= getattr(self, k) <= 1:
                 raise InputError(f"{k} must be in [0, 1], got {getattr(self, k)!r}")
+
+
+#: The field profile's view correlation (:func:`field_tracking`). On the field validation sets
+#: (benchmarks/DECISIONS.md) the errors over their stated std of one fruit's views correlate by
+#: 0.52 (true masks, degraded) and 0.55 (the colour segmenter); at 0.5 the fused errors over
+#: their stated std are as large as a frame's (RMS 0.69 / 0.83 fused against 0.68 / 0.86 a
+#: frame, true masks; 0.76 / 1.01 against 0.77 / 0.94, the segmenter), at 0.2 20-30 % larger.
+FIELD_VIEW_CORRELATION = 0.5
+#: The tracking profiles a user picks by name, those of the sizing
+#: (:data:`pomona.rgbd.sizing_config.SIZING_PROFILES`).
+TRACK_PROFILES = ("ideal", "field")
+
+
+def field_tracking(base: TrackOptions | None = None) -> TrackOptions:
+    """``base`` (default :class:`TrackOptions`) for a field sensor's frames, sized with
+    :func:`pomona.rgbd.sizing_config.field_sizing`: the views' errors correlated by
+    ``FIELD_VIEW_CORRELATION`` rather than ``VIEW_CORRELATION``. A field sensor's views of
+    one fruit share more than the ideal sensor's: the range's systematic error (drawn once a
+    sequence), the skin's offset, the segmenter's edge on the same cultivar's colour and the
+    fruit's shape at the orientation all frames see it near (benchmarks/DECISIONS.md)."""
+    return replace(base or TrackOptions(), view_correlation=FIELD_VIEW_CORRELATION)
+
+
+def track_profile(name: str, base: TrackOptions | None = None) -> TrackOptions:
+    """``base`` (default :class:`TrackOptions`) under the profile ``name`` of
+    :data:`TRACK_PROFILES`: ``ideal`` as it is, ``field`` :func:`field_tracking`."""
+    if name not in TRACK_PROFILES:
+        raise InputError(f"tracking profile {name!r}: not one of {', '.join(TRACK_PROFILES)}")
+    base = base or TrackOptions()
+    return field_tracking(base) if name == "field" else base
 
 
 @dataclass(frozen=True)
@@ -368,12 +411,14 @@ class _Joiner:
         return frames, len(order)
 
 
-def _fuse_diameters(d: np.ndarray, s: np.ndarray) -> tuple[float, float, np.ndarray]:
+def _fuse_diameters(
+    d: np.ndarray, s: np.ndarray, rho: float = VIEW_CORRELATION
+) -> tuple[float, float, np.ndarray]:
     """(mean, std, used) of one track's view diameters ``d`` with uncertainties ``s``: the
     inverse-variance mean, views beyond ``OUTLIER_SIGMAS`` left out one by one (the worst
-    first) while more than two remain, its uncertainty that of correlated views
-    (``VIEW_CORRELATION``), widened by the Birge ratio where the views scatter more than they
-    state."""
+    first) while more than two remain, its uncertainty that of views correlated by ``rho``
+    (:attr:`TrackOptions.view_correlation`), widened by the Birge ratio where the views scatter
+    more than they state."""
     use = np.ones(len(d), dtype=bool)
     while True:
         w = 1.0 / s[use] ** 2
@@ -386,7 +431,7 @@ def _fuse_diameters(d: np.ndarray, s: np.ndarray) -> tuple[float, float, np.ndar
             break
         use[worst] = False
     n = int(use.sum())
-    var *= 1.0 + VIEW_CORRELATION * (n - 1)
+    var *= 1.0 + rho * (n - 1)
     if n > 1:
         chi2 = float(np.sum(((d[use] - mean) / s[use]) ** 2)) / (n - 1)
         var *= max(1.0, chi2)
@@ -411,11 +456,13 @@ def _poses(n: int, regs: list[tuple[int, int, Registration]]) -> tuple[np.ndarra
     return pose, group
 
 
-def _fuse_centre(frames, pose, mem, used) -> tuple[np.ndarray, np.ndarray]:
+def _fuse_centre(
+    frames, pose, mem, used, rho: float = VIEW_CORRELATION
+) -> tuple[np.ndarray, np.ndarray]:
     """(centre, covariance) of one track in its group's reference frame: the information-
     weighted mean of the views ``used`` (each view's centre uncertain along its own camera's
-    axes), its covariance that of views correlated by ``VIEW_CORRELATION`` and widened by the
-    Birge ratio where they scatter more than they state."""
+    axes), its covariance that of views correlated by ``rho`` and widened by the Birge ratio
+    where they scatter more than they state."""
     info = np.zeros((3, 3))
     vec = np.zeros(3)
     views = []
@@ -431,7 +478,7 @@ def _fuse_centre(frames, pose, mem, used) -> tuple[np.ndarray, np.ndarray]:
     cov = np.linalg.inv(info)
     centre = cov @ vec
     n = len(views)
-    cov = cov * (1.0 + VIEW_CORRELATION * (n - 1))
+    cov = cov * (1.0 + rho * (n - 1))
     if n > 1:
         chi2 = sum(float((x - centre) @ inv @ (x - centre)) for x, inv in views) / (3 * (n - 1))
         cov = cov * max(1.0, chi2)
@@ -494,15 +541,16 @@ def track_fruits(frames: list[FrameFruits], options: TrackOptions | None = None)
             continue
         d = np.array([frames[k].diameters[i] for k, i in mem])
         s = np.array([frames[k].diameter_std[i] for k, i in mem])
-        mean, std, used = _fuse_diameters(d, s)
+        mean, std, used = _fuse_diameters(d, s, opts.view_correlation)
         for k, i in mem:
             out_d[k][i], out_ds[k][i] = mean, std
             views[k][i] = int(used.sum())
         fused.append((mem, used))
-    centres = [_fuse_centre(frames, pose, mem, used) for mem, used in fused]
+    rho = opts.view_correlation
+    centres = [_fuse_centre(frames, pose, mem, used, rho) for mem, used in fused]
     for _ in range(POSE_ROUNDS):
         pose = _refine_poses(frames, pose, group, fused, centres)
-        centres = [_fuse_centre(frames, pose, mem, used) for mem, used in fused]
+        centres = [_fuse_centre(frames, pose, mem, used, rho) for mem, used in fused]
     out_c = [f.centers.copy() for f in frames]
     out_cs = [f.center_std.copy() for f in frames]
     for (mem, _used), (c_ref, cov_ref) in zip(fused, centres, strict=True):
