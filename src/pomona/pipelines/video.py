@@ -44,7 +44,7 @@ from pomona.video.associate import (
 )
 from pomona.video.ball import BallConfig, ball_scale, detect_ball, instances_without_ball
 from pomona.video.calibrate import MarkerCalibrationConfig, camera_from_markers
-from pomona.video.crops import CropInstance
+from pomona.video.crops import ColorPatches, CropInstance
 from pomona.video.dense import (
     DenseConfig,
     DenseView,
@@ -145,6 +145,12 @@ class VideoConfig:
             uncertainty grows as the misfit squared). None: 0.7 for a segmenter (its good fits'
             median on the validation videos, fits within 3 mm of the truth: 0.67 px, against
             0.39 px with true masks), ``outline.misfit_ref_px`` for given instance maps.
+        snap_edges: move each view's free outline (not along the image border, not against a
+            nearer fruit) onto the keyframe's colour edge before the outline fit
+            (:attr:`~pomona.video.outline.OutlineConfig.edges`: its settings; the colour kept
+            only round the instances, :class:`~pomona.video.crops.ColorPatches`). None: on for
+            a segmenter, off for given instance maps. Off by default: on the validation videos
+            it took the colour segmenter's bias from -3.1 to about 0 mm but counted fewer fruits.
         mask_containment: the least share of an instance's pixels within a fruit's projected
             disc for it to join the fruit's track (:attr:`~pomona.video.associate.
             AssociateConfig.containment`). None: 0.8 for a segmenter (its masks of one fruit
@@ -195,6 +201,7 @@ class VideoConfig:
     mask_edge_px: float | None = None
     mask_bleed_px: float | None = None
     mask_misfit_px: float | None = None
+    snap_edges: bool | None = False
     mask_containment: float | None = None
     duplicate_frac: float = 0.6
     circle_split: CircleSplitConfig | None = field(default_factory=CircleSplitConfig)
@@ -445,6 +452,22 @@ def keyframe_views(rec, kf, instances, und) -> tuple[list[View], list[str]]:
     return views, files
 
 
+def snapping(cfg: VideoConfig) -> bool:
+    """Whether the outline fit moves the outlines onto the keyframes' colour edges."""
+    if cfg.outline.edges is None:
+        return False
+    return cfg.snap_edges if cfg.snap_edges is not None else cfg.masks_dir is None
+
+
+def keyframe_colors(views: list[View], files: list[str], kf: Keyframes, und, pad: int) -> dict:
+    """Each view's keyframe colour (undistorted like its masks) kept ``pad`` pixels round its
+    instances' boxes (:class:`~pomona.video.crops.ColorPatches`), by view name."""
+    return {
+        v.name: ColorPatches.around(und.image(read_rgb(kf.image_dir / f)), v.instances, pad)
+        for v, f in zip(views, files, strict=True)
+    }
+
+
 def dense_cloud(world: Reconstruction, views, files, kf: Keyframes, und, dense: DenseConfig):
     """The fused masked dense cloud of the fruits (:func:`pomona.video.dense.dense_fruit_cloud`)
     over the registered keyframes, the depth range from the sparse points when the settings give
@@ -506,6 +529,8 @@ def outline_config(cfg: VideoConfig):
     if out.bleed_px is None and bleed is not None:
         out = replace(out, bleed_px=bleed)
     misfit = cfg.mask_misfit_px if cfg.mask_misfit_px is not None else (0.7 if segmenter else None)
+    if not snapping(cfg):
+        out = replace(out, edges=None)
     return out if misfit is None else replace(out, misfit_ref_px=misfit)
 
 
@@ -534,11 +559,14 @@ def _with_mask_edge(fit, track: FruitTrack, views: list[View], edge_px: float):
     return float(np.hypot(fit.diameter_std, 2 * edge)), np.hypot(fit.center_std, edge)
 
 
-def _fit_sized(t, views, tracks, cloud, cfg: VideoConfig, outline, edge_px, size_range, parts):
+def _fit_sized(
+    t, views, tracks, cloud, cfg: VideoConfig, outline, edge_px, size_range, parts, colors=None
+):
     """The track's outline fit with its stated stds, or None when it fails, lies outside
     ``size_range`` (metres) or is more uncertain than ``cfg.max_relative_std`` (``parts``: its
-    :func:`~pomona.video.associate.outline_parts`, or None)."""
-    obs = outline_observations(t, views, tracks, parts)
+    :func:`~pomona.video.associate.outline_parts`, or None; ``colors``: the views' colour for
+    the edge snap, by name, or None)."""
+    obs = outline_observations(t, views, tracks, parts, colors)
     pts, sig = _track_points(t, cloud)
     try:
         fit = fit_outline_sphere(obs, outline, points=pts, point_sigma=sig)
@@ -552,7 +580,9 @@ def _fit_sized(t, views, tracks, cloud, cfg: VideoConfig, outline, edge_px, size
     return fit, d_std, c_std
 
 
-def _fit_tracks(multi, views, tracks, cloud, cfg: VideoConfig, size_range, fits, progress):
+def _fit_tracks(
+    multi, views, tracks, cloud, cfg: VideoConfig, size_range, fits, progress, colors=None
+):
     """:func:`_fit_sized` of each track of ``multi``, those not in ``fits`` (when given) on
     ``cfg.fit_threads`` threads (each fit is one track's alone: the same results in any
     order), and ``fits`` updated with them."""
@@ -569,7 +599,7 @@ def _fit_tracks(multi, views, tracks, cloud, cfg: VideoConfig, size_range, fits,
 
     def fit(item):
         t, parts = item
-        return _fit_sized(t, views, tracks, cloud, cfg, outline, edge_px, size_range, parts)
+        return _fit_sized(t, views, tracks, cloud, cfg, outline, edge_px, size_range, parts, colors)
 
     done = {}
     n = cfg.fit_threads if cfg.fit_threads > 0 else len(os.sched_getaffinity(0))
@@ -591,6 +621,7 @@ def measure_tracks(
     metric: bool,
     progress: Progress | None = None,
     fits: dict | None = None,
+    colors: dict | None = None,
 ) -> tuple[list[FruitRecord], list[FruitTrack], int]:
     """One record per track seen in ``cfg.min_views`` keyframes or more, sized from its
     outlines (and its dense points) within ``cfg.max_relative_std``. Returns the records, their
@@ -598,14 +629,15 @@ def measure_tracks(
     uncertain, or outside the diameter range). ``fits``: sizes found already, by what each
     depends on (:func:`pomona.video.associate.outline_parts`; kept by the caller across
     passes: a track whose instances and occluders are the same objects is not fitted again).
-    Without a metric scale (``metric`` False) sizes are in model units and no size range
+    ``colors``: each view's colour round its instances, by name (:func:`keyframe_colors`), for
+    the outline fit's edge snap; None: the masks' outlines as they are. Without a metric scale (``metric`` False) sizes are in model units and no size range
     applies."""
     records, kept, unsized = [], [], 0
     lo, hi = (v / 1000 for v in cfg.diameter_range_mm) if metric else (0.0, np.inf)
     multi = [t for t in tracks if t.multi_view]
     unsized = sum(t.n_views < cfg.min_views for t in multi)
     multi = [t for t in multi if t.n_views >= cfg.min_views]
-    sized = _fit_tracks(multi, views, tracks, cloud, cfg, (lo, hi), fits, progress)
+    sized = _fit_tracks(multi, views, tracks, cloud, cfg, (lo, hi), fits, progress, colors)
     for t, found in zip(multi, sized, strict=True):
         if found is None:
             unsized += 1
@@ -654,10 +686,12 @@ def drop_duplicates(
     return out, [tracks[k] for k in keep], len(records) - len(keep)
 
 
-def find_fruits(world, views, files, cloud, cfg: VideoConfig, metric: bool, progress=None):
+def find_fruits(
+    world, views, files, cloud, cfg: VideoConfig, metric: bool, progress=None, colors=None
+):
     """Associate the views' instances, size the tracks, and (for a segmenter's masks, with
     ``cfg.resplit``) cut each sized fruit's instances to its projected outline and do both
-    again; a fruit found twice counted once. Returns the views (as cut), all tracks, the
+    again; a fruit found twice counted once (``colors``: as :func:`measure_tracks`). Returns the views (as cut), all tracks, the
     records, their tracks and how many tracks were not sized."""
     cutting = cfg.resplit is not None and cfg.masks_dir is None
     rounds = cfg.resplit.rounds if cutting else 0
@@ -668,7 +702,9 @@ def find_fruits(world, views, files, cloud, cfg: VideoConfig, metric: bool, prog
     for k in range(rounds + 1):
         obs = point_observations(world, files, views)
         tracks = associate(views, associate_config(cfg), world.points, obs)
-        records, kept, n_out = measure_tracks(views, tracks, cloud, cfg, metric, progress, fits)
+        records, kept, n_out = measure_tracks(
+            views, tracks, cloud, cfg, metric, progress, fits, colors
+        )
         records, kept, n_dup = drop_duplicates(records, kept, cfg.duplicate_frac)
         if k == rounds or not records:
             break
@@ -746,11 +782,14 @@ def run_video(
         config = without_sizes(config)
     und = undistorter(world)
     views, files = keyframe_views(world, kf, instances, und)
+    colors = None
+    if snapping(config):
+        colors = keyframe_colors(views, files, kf, und, config.outline.edges.reach_px)
     cloud = None
     if config.dense is not None:
         cloud, _ = dense_cloud(world, views, files, kf, und, config.dense)
     views, tracks, records, kept, n_out = find_fruits(
-        world, views, files, cloud, config, metric, progress
+        world, views, files, cloud, config, metric, progress, colors
     )
     times["fruits"] = time.perf_counter() - t0
     single = sum(not t.multi_view for t in tracks)

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,7 +43,7 @@ from pomona.camera import CameraIntrinsics
 from pomona.errors import InputError
 from pomona.segment2d import Instance
 from pomona.video.cones import ray_normal_equations
-from pomona.video.crops import CropInstance
+from pomona.video.crops import ColorPatches, CropInstance
 from pomona.video.outline import OutlineObservation, mask_outline
 
 log = logging.getLogger(__name__)
@@ -680,29 +680,41 @@ def outline_observations(
     views: Sequence[View],
     tracks: Sequence[FruitTrack] = (),
     parts: list[tuple[int, tuple, tuple]] | None = None,
+    colors: Mapping[str, ColorPatches] | None = None,
 ) -> list[OutlineObservation]:
     """A track's views for :func:`pomona.video.outline.fit_outline_sphere`: each member's mask
     (with its fragments), and as occluders the members of the other ``tracks`` in that view whose
-    centres lie nearer the camera (``parts``: :func:`outline_parts` of them, made already)."""
+    centres lie nearer the camera (``parts``: :func:`outline_parts` of them, made already);
+    with ``colors`` (by view name, kept round the view's instances as they were before any cut)
+    each view's colour too, the window widened to the patches' pad."""
     out = []
     for vi, own, occluders in parts or outline_parts(track, views, tracks):
         view = views[vi]
-        window = _window(own, (view.intrinsics.height, view.intrinsics.width))
+        patches = None if colors is None else colors.get(view.name)
+        pad = 1 if patches is None else max(patches.pad, 1)
+        window = _window(own, (view.intrinsics.height, view.intrinsics.width), pad)
         mask = _paste(own, window)
         occ = _paste(occluders, window)
+        color = None if patches is None else patches.window(*window)
         out.append(
             OutlineObservation(
-                view.cam_from_world, view.intrinsics, mask=mask, occluder=occ, origin=window[:2]
+                view.cam_from_world,
+                view.intrinsics,
+                mask=mask,
+                occluder=occ,
+                origin=window[:2],
+                color=color,
             )
         )
     return out
 
 
-def _window(instances, shape: tuple[int, int]) -> tuple[int, int, int, int]:
-    """``(y0, x0, y1, x1)``: the instances' boxes and a pixel round them, within the image."""
+def _window(instances, shape: tuple[int, int], pad: int = 1) -> tuple[int, int, int, int]:
+    """``(y0, x0, y1, x1)``: the instances' boxes and ``pad`` pixels round them, within the
+    image."""
     boxes = np.array([inst.box_xyxy for inst in instances])
-    x0, y0 = (int(v) - 1 for v in boxes[:, :2].min(axis=0))
-    x1, y1 = (int(v) + 1 for v in boxes[:, 2:].max(axis=0))
+    x0, y0 = (int(v) - pad for v in boxes[:, :2].min(axis=0))
+    x1, y1 = (int(v) + pad for v in boxes[:, 2:].max(axis=0))
     return max(y0, 0), max(x0, 0), min(y1, shape[0]), min(x1, shape[1])
 
 

@@ -53,7 +53,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -61,6 +61,7 @@ from pomona.camera import CameraIntrinsics
 from pomona.errors import FitError, InputError
 from pomona.stats import robust_sigma_about
 from pomona.video.cones import OutlineData, SphereModel, SpheroidModel, initial_sphere
+from pomona.video.edges import EdgeSnapConfig, snap_outline
 
 log = logging.getLogger(__name__)
 
@@ -139,6 +140,10 @@ class OutlineConfig:
             (median error 0.27 against 0.25 mm, RMSE without the worst two 0.56 against 0.57
             mm; ``benchmarks/DECISIONS.md``); videos of up to 20 keyframes are fitted on all.
             None: every stage on all views.
+        edges: the free cracks of a view given with its colour (:attr:`OutlineObservation.
+            color`) are moved onto the colour edge within ``edges.search_px`` of them
+            (:func:`pomona.video.edges.snap_outline`) before the fit; None: the cracks as the
+            mask gives them (so too for a view without colour).
     """
 
     model: str = "spheroid"
@@ -168,6 +173,7 @@ class OutlineConfig:
     mode_temperature: float = 0.005
     numeric_jacobian: bool = False
     fit_views: int | None = 20
+    edges: EdgeSnapConfig | None = field(default_factory=EdgeSnapConfig)
 
     def __post_init__(self) -> None:
         lo, hi = self.diameter_range_m
@@ -207,6 +213,10 @@ class OutlineObservation:
             (rows ``y0 ..``, columns ``x0 ..``; it must hold the mask's pixels and a pixel round
             them, or reach the image border): the same outline as the full-frame masks, without
             making them. None: ``mask`` is the whole image.
+        color: optional (H, W, 3) uint8 RGB of the same window of the (undistorted) keyframe:
+            with :attr:`OutlineConfig.edges` the mask's free cracks move onto its colour edge.
+            Only the pixels within :attr:`~pomona.video.edges.EdgeSnapConfig.reach_px` of the
+            mask are read.
     """
 
     cam_from_world: np.ndarray
@@ -215,6 +225,7 @@ class OutlineObservation:
     boundary_px: np.ndarray | None = None
     occluder: np.ndarray | None = None
     origin: tuple[int, int] | None = None
+    color: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -329,7 +340,9 @@ def _pose(obs: OutlineObservation, i: int) -> tuple[np.ndarray, np.ndarray]:
     return R, t
 
 
-def _outline_px(obs: OutlineObservation, i: int, border_px: float) -> np.ndarray:
+def _outline_px(
+    obs: OutlineObservation, i: int, border_px: float, edges: EdgeSnapConfig | None = None
+) -> np.ndarray:
     intr = obs.intrinsics
     if obs.boundary_px is not None:
         px = np.asarray(obs.boundary_px, dtype=float).reshape(-1, 2)
@@ -365,15 +378,28 @@ def _outline_px(obs: OutlineObservation, i: int, border_px: float) -> np.ndarray
     if occ is not None and np.asarray(occ).shape != mask.shape:
         raise InputError(f"observation {i}: occluder must be {mask.shape} bool like the mask")
     px = mask_outline(mask, occ)
+    if obs.color is not None and edges is not None:
+        px = _snapped(px, mask, occ, obs.color, i, edges)
     if y0 or x0:
         px += (x0, y0)
     return px
 
 
-def _view_rays(obs: OutlineObservation, i: int, border_px: float):
+def _snapped(px, mask, occ, color, i: int, edges: EdgeSnapConfig) -> np.ndarray:
+    """The cracks ``px`` of ``mask`` (the window's pixels) moved onto ``color``'s edge."""
+    col = np.asarray(color)
+    if col.dtype != np.uint8 or col.shape != (*mask.shape, 3):
+        raise InputError(
+            f"observation {i}: color must be {(*mask.shape, 3)} uint8 RGB, the mask's window, "
+            f"got {col.shape} {col.dtype}"
+        )
+    return snap_outline(px, mask, col, occ, edges)[0]
+
+
+def _view_rays(obs: OutlineObservation, i: int, border_px: float, edges=None):
     """(N, 3) unit world rays of a view's outline, (N,) pixels per radian, eye (3,), R (3, 3)."""
     R, t = _pose(obs, i)
-    px = _outline_px(obs, i, border_px)
+    px = _outline_px(obs, i, border_px, edges)
     intr = obs.intrinsics
     d = np.stack(
         [(px[:, 0] - intr.cx) / intr.fx, (px[:, 1] - intr.cy) / intr.fy, np.ones(len(px))], 1
@@ -607,7 +633,7 @@ def fit_outline_sphere(
             f"outline sphere: {len(obs)} view(s) given, at least {cfg.min_views} needed "
             "(a fruit seen in one view has no 3D outline fit)"
         )
-    views = [_view_rays(o, i, cfg.border_px) for i, o in enumerate(obs)]
+    views = [_view_rays(o, i, cfg.border_px, cfg.edges) for i, o in enumerate(obs)]
     keep = [i for i, v in enumerate(views) if len(v[0]) >= cfg.min_view_px]
     if len(keep) < cfg.min_views:
         raise FitError(
