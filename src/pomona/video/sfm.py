@@ -46,7 +46,6 @@ _MODELS = ("auto", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 # Where each model's distortion parameters go among OpenCV's (k1, k2, p1, p2, k3).
 _DIST_SLOTS = {"PINHOLE": (), "SIMPLE_RADIAL": (0,), "RADIAL": (0, 1), "OPENCV": (0, 1, 2, 3)}
 _MODEL_FORMAT = "pomona-sfm-model"
-_NEVER = 2**31 - 1  # residuals from which COLMAP's bundle adjustment goes multi-threaded
 
 
 @dataclass(frozen=True)
@@ -77,13 +76,14 @@ class SfmConfig:
         refine_focal_length: with given intrinsics, let bundle adjustment refine the focal length
             (and the distortion of a model with any); without intrinsics both are always refined.
         threads: CPU threads (-1: all).
-        deterministic: bundle adjustment on one thread, so that the same images and settings
-            give the same model bit for bit (with the images numbered in name order, the rest
-            of the orientation already does). Ceres on several threads adds the threads' sums
-            in the order they finish: the poses differ in the last digits from run to run,
-            and the mapper's later choices (points kept, images registered) with them. False:
-            bundle adjustment of large models (COLMAP's 50,000 residuals and up) on
-            ``threads`` threads, faster on more cores, not repeatable.
+        deterministic: the incremental mapper on one thread, so that the same images and
+            settings give the same model bit for bit (feature extraction and matching stay on
+            ``threads`` threads: with the images numbered in name order they repeat).
+            On several threads the mapper's choice of the initial image pair depends on which
+            thread finishes first, and Ceres adds the threads' sums in the order they finish
+            (large models: COLMAP's 50,000 residuals and up): the poses and points differ
+            from run to run, and the fruits with them. False: the mapper on ``threads``
+            threads, faster on more cores, not repeatable.
         min_registered_images: a model with fewer registered images is a failure.
         min_matches: verified matches an image pair needs to be used by the mapper.
         seed: random seed of COLMAP's RANSAC and mapper.
@@ -511,10 +511,8 @@ def _match(pycolmap, db, names: tuple[str, ...], config: SfmConfig) -> None:
 
 def _map(pycolmap, db, image_dir, names, work, intrinsics, config) -> dict:
     opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = config.threads
+    opts.num_threads = 1 if config.deterministic else config.threads
     opts.random_seed = config.seed
-    if config.deterministic:
-        opts.ba_min_num_residuals_for_cpu_multi_threading = _NEVER
     opts.min_num_matches = config.min_matches
     opts.min_model_size = config.min_registered_images
     opts.image_names = list(names)
