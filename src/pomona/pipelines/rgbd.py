@@ -40,6 +40,7 @@ from pomona.rgbd.sizing import (
     shrink_to_population,
     state_disagreement,
     state_mask_edge,
+    state_tall_doubt,
 )
 from pomona.segment2d import Instance, Segmenter, make_segmenter, masks_complete
 
@@ -307,6 +308,7 @@ def _process_frame(color, depth_m, intrinsics, config, segmenter, name, rng) -> 
     )
     shrunk = state_disagreement(shrunk, cfg.sizing)
     shrunk = state_mask_edge(shrunk, intrinsics.fx, cfg.sizing)
+    shrunk = state_tall_doubt(shrunk, intrinsics.fx, cfg.sizing)
     fruits = [dataclasses.replace(f, estimate=e) for f, e in zip(fruits, shrunk, strict=True)]
     t["fit"] = time.perf_counter() - t0 + found.t_noise
     warnings = check_frame(

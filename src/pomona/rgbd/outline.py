@@ -36,6 +36,8 @@ __all__ = [
     "one_surface",
     "outline_only",
     "outline_reading",
+    "tall_doubt",
+    "tall_probability",
     "usable_silhouette",
 ]
 
@@ -80,6 +82,53 @@ def outline_reading(
     if not rmin <= r <= rmax:
         return None
     return OutlineReading(sil.axis * dist, r, r_se, 2.0 * dist * across)
+
+
+def tall_doubt(sil: SilhouetteFit, cfg: SizingConfig, f_px: float) -> float:
+    """The RMS error, as a share of the reading, of the largest-width diameter
+    ``big - minor_weight (big - small)`` of outline ``sil`` (``f_px``: the focal length, pixels)
+    when the fruit's equator may be its outline's minor axis (a tall fruit, with the probability
+    :func:`tall_probability` gives) or its major (a flat one)."""
+    big, small = float(max(sil.tan_axes)), float(min(sil.tan_axes))
+    # The axes' ratio is known to the fit's own error and a mask edge's on either axis.
+    sigma = math.hypot(
+        math.sqrt(2.0) * sil.tan_radius_std / sil.tan_radius,
+        cfg.mask_edge_px / max(sil.tan_radius * f_px, 1.0),
+    )
+    p = tall_probability(big / small, sigma, cfg.silhouette.aspect_prior)
+    w = cfg.minor_weight
+    rms = (big - small) * math.sqrt(p * (1.0 - w) ** 2 + (1.0 - p) * w**2)
+    return rms / (big - w * (big - small))
+
+
+_ASPECT_Z = np.linspace(-4.0, 4.0, 81)  # the aspect prior's grid, in its sigmas
+_COS_VIEW = (np.arange(200) + 0.5) / 200  # cosines of the view off the stem, any orientation
+
+
+def tall_probability(ratio: float, ratio_sigma: float, aspect_prior: tuple[float, float]) -> float:
+    """The probability that a fruit whose outline's axes are ``ratio`` >= 1 to one (their log
+    known to ``ratio_sigma``) is taller along its stem than wide, for a fruit of revolution
+    whose height / width is log-normal ``aspect_prior`` ((mean, sigma) of its log) and whose
+    stem points in any direction. Such a fruit's outline always shows its equator as one axis;
+    the other, the stem's, is ``sqrt(u^2 + k^2 (1 - u^2))`` of it at aspect ``k``, ``u`` the
+    cosine of the view off the stem: the minor axis for a tall fruit, the major for a flat one.
+    """
+    mu, sd = aspect_prior
+    log_k = mu + sd * _ASPECT_Z
+    prior = np.exp(-0.5 * _ASPECT_Z**2)
+    k = np.exp(log_k)[:, None]
+    u = _COS_VIEW[None, :]
+    seen = 0.5 * np.log(u**2 + k**2 * (1.0 - u**2))  # log of the stem axis over the equator
+    x, s = math.log(max(ratio, 1.0)), max(ratio_sigma, 1e-6)
+    # The outline's ratio is major over minor: |seen|, its noise folded likewise.
+    like = np.exp(-0.5 * ((x - np.abs(seen)) / s) ** 2) + np.exp(
+        -0.5 * ((x + np.abs(seen)) / s) ** 2
+    )
+    per_k = prior * like.mean(axis=1)
+    total = float(per_k.sum())
+    if not total > 0:
+        return float(np.mean(log_k > 0))
+    return float(per_k[log_k > 0].sum() / total)
 
 
 def _distance_from_depth(

@@ -16,6 +16,7 @@ import numpy as np
 
 from pomona.records import size_confidence
 from pomona.rgbd.estimate import FruitEstimate
+from pomona.rgbd.outline import tall_doubt
 from pomona.rgbd.sizing_config import SizingConfig
 from pomona.stats import column_medians, robust_sigma_about
 
@@ -24,6 +25,7 @@ __all__ = [
     "size_distribution",
     "state_disagreement",
     "state_mask_edge",
+    "state_tall_doubt",
 ]
 
 
@@ -135,6 +137,27 @@ def state_mask_edge(
         return list(estimates)
     return [
         _stated(e, 2.0 * cfg.mask_edge_px * float(np.linalg.norm(e.center)) / fx) for e in estimates
+    ]
+
+
+def state_tall_doubt(
+    estimates: list[FruitEstimate], fx: float, config: SizingConfig | None = None
+) -> list[FruitEstimate]:
+    """Each outline-sized estimate with the doubt of its largest width joined to its stated
+    uncertainty (``config.tall_doubt`` with ``largest_width``): the reading's RMS error between
+    a tall fruit, whose equator is the outline's minor axis, and a flat one, whose equator is
+    its major (:func:`pomona.rgbd.outline.tall_doubt`, ``fx`` the colour camera's focal length,
+    pixels). Every view of a tall fruit seen from the side reads its height alike. Applied
+    after :func:`shrink_to_population`, so that it changes what is stated, not what is
+    measured."""
+    cfg = config or SizingConfig()
+    if not (cfg.largest_width and cfg.tall_doubt):
+        return list(estimates)
+    return [
+        _stated(e, tall_doubt(e.silhouette, cfg, fx) * e.diameter)
+        if e.silhouette is not None and e.method.startswith("silhouette")
+        else e
+        for e in estimates
     ]
 
 

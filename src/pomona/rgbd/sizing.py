@@ -33,7 +33,12 @@ from pomona.rgbd.flatness import is_flat
 from pomona.rgbd.fusion import center_prior, size_fruit
 from pomona.rgbd.leaf_trim import trim_green
 from pomona.rgbd.outline import one_surface, outline_only, outline_reading, usable_silhouette
-from pomona.rgbd.population import shrink_to_population, state_disagreement, state_mask_edge
+from pomona.rgbd.population import (
+    shrink_to_population,
+    state_disagreement,
+    state_mask_edge,
+    state_tall_doubt,
+)
 from pomona.rgbd.sizing_config import SizingConfig
 from pomona.rgbd.sphere import SizePrior
 from pomona.rgbd.trim import trim_to_sphere
@@ -52,6 +57,7 @@ __all__ = [
     "sphere_reading",
     "state_disagreement",
     "state_mask_edge",
+    "state_tall_doubt",
     "trim_to_sphere",
     "unbounded_sphere",
 ]

@@ -101,6 +101,12 @@ class SizingConfig:
         minor_weight: with ``largest_width``, the diameter is the major axis less this share of
             its excess over the minor: a tall (prolate) fruit's equator is its outline's minor
             axis, and the outline alone does not tell tall from flat.
+        tall_doubt: with ``largest_width``, what that costs joins the stated uncertainty: the
+            RMS error of the reading when the fruit's equator is its outline's minor axis (a
+            tall fruit, with the probability :func:`pomona.rgbd.outline.tall_probability` gives
+            for the outline's axes under ``silhouette.aspect_prior`` at any orientation) or its
+            major (a flat one). A tall fruit seen from the side reads its height: every view of
+            it alike, so a track's views share that error.
         flat_max_share, flat_min_sigmas: a fruit is left out when its points' relief (RMS
             distance from their best plane) is under ``flat_max_share`` of the relief its
             measured sphere would show along the same rays, where that is at least
@@ -145,6 +151,7 @@ class SizingConfig:
     disagreement: float = 0.5
     largest_width: bool = False
     minor_weight: float = 0.0
+    tall_doubt: bool = False
     flat_max_share: float = 0.0
     leaf_green_a: float = 0.0
     flat_min_sigmas: float = 3.0
@@ -172,6 +179,7 @@ class SizingConfig:
 FIELD_SIZING = {
     "largest_width": True,
     "minor_weight": 0.1,
+    "tall_doubt": True,
     "sphere_radius_rmse": 6.0,
     "mask_edge_px": 1.0,
     "flat_max_share": 0.4,
@@ -186,8 +194,8 @@ def field_sizing(base: SizingConfig | None = None) -> SizingConfig:
     (``silhouette.snap_search_px``: edges off the limb by 1-3 px either way), the outline's rim
     found by consensus (``silhouette.rim_tol_px``: leaf bits taken in, shaded sides missed),
     the diameter read as the outline's largest width (``largest_width``, ``minor_weight``: an
-    oblate fruit at any orientation) and a sphere's radius on field depth trusted less
-    (``sphere_radius_rmse``), and a mask edge left off the limb by less after the search
+    oblate fruit at any orientation; ``tall_doubt``: what a tall one costs it, stated) and a
+    sphere's radius on field depth trusted less (``sphere_radius_rmse``), and a mask edge left off the limb by less after the search
     (``mask_edge_px``, what is stated), and an outline whose depth is flat where a fruit of its
     size would bulge left out (``flat_max_share``: a leaf the segmenter took), and the mask's
     leaf-green regions taken out of the outline as occluders (``leaf_green_a``). The defaults
