@@ -131,7 +131,10 @@ class VideoConfig:
         mask_edge_px: standard error of a mask's outline, pixels, that every view of a fruit may
             share (a segmenter that stops short of the skin's edge does so in every keyframe, so
             the outline fit cannot see it or average it away): added to each size's stated
-            uncertainty as ``2 * mask_edge_px * depth / focal``. None: 1.0 for a segmenter (the
+            uncertainty as ``2 * mask_edge_px * depth / focal``. None: 0.75 for a segmenter's
+            outlines snapped to the colour edges (``snap_edges``; error / stated std RMS on the
+            validation videos 1.01 colour, 0.82 Mask R-CNN, against 0.84 and 0.71 with 1.0),
+            1.0 for a segmenter's outlines as they are (the
             colour segmenter's masks against the true ones on the validation videos: equivalent
             radius 0.2 px short on average, RMS 1.5 px; with the resplit pass, error / std RMS
             0.87 over its fruits there, 98 % within 2 std; 1.5 px: 0.64), 0 for given maps.
@@ -148,9 +151,14 @@ class VideoConfig:
         snap_edges: move each view's free outline (not along the image border, not against a
             nearer fruit) onto the keyframe's colour edge before the outline fit
             (:attr:`~pomona.video.outline.OutlineConfig.edges`: its settings; the colour kept
-            only round the instances, :class:`~pomona.video.crops.ColorPatches`). None: on for
-            a segmenter, off for given instance maps. Off by default: on the validation videos
-            it took the colour segmenter's bias from -3.1 to about 0 mm but counted fewer fruits.
+            only round the instances, :class:`~pomona.video.crops.ColorPatches`), in a last
+            sizing of the tracks (the resplit's cuts are made on the masks' own outlines).
+            None: on for a segmenter, off for given instance maps. On the validation videos
+            (``benchmarks/DECISIONS.md``) it took the colour segmenter's median diameter error
+            from 3.15 to 2.26 mm (bias -3.1 to -1.3 mm, RMSE 7.3 to 5.5 mm) and the Mask R-CNN's
+            from 3.61 to 1.53 mm (bias +1.0 to +0.3 mm, RMSE 6.9 to 6.7 mm), the counts within
+            two fruits; with the true masks, exact already, it made them worse (median 0.58 to
+            0.94 mm).
         mask_containment: the least share of an instance's pixels within a fruit's projected
             disc for it to join the fruit's track (:attr:`~pomona.video.associate.
             AssociateConfig.containment`). None: 0.8 for a segmenter (its masks of one fruit
@@ -201,7 +209,7 @@ class VideoConfig:
     mask_edge_px: float | None = None
     mask_bleed_px: float | None = None
     mask_misfit_px: float | None = None
-    snap_edges: bool | None = False
+    snap_edges: bool | None = None
     mask_containment: float | None = None
     duplicate_frac: float = 0.6
     circle_split: CircleSplitConfig | None = field(default_factory=CircleSplitConfig)
@@ -517,7 +525,9 @@ def point_observations(rec: Reconstruction, files: list[str], views: list[View])
 def _edge_px(cfg: VideoConfig) -> float:
     if cfg.mask_edge_px is not None:
         return cfg.mask_edge_px
-    return 0.0 if cfg.masks_dir is not None else 1.0
+    if cfg.masks_dir is not None:
+        return 0.0
+    return 0.75 if snapping(cfg) else 1.0
 
 
 def outline_config(cfg: VideoConfig):
@@ -691,8 +701,11 @@ def find_fruits(
 ):
     """Associate the views' instances, size the tracks, and (for a segmenter's masks, with
     ``cfg.resplit``) cut each sized fruit's instances to its projected outline and do both
-    again; a fruit found twice counted once (``colors``: as :func:`measure_tracks`). Returns the views (as cut), all tracks, the
-    records, their tracks and how many tracks were not sized."""
+    again; a fruit found twice counted once. With ``colors`` (as :func:`measure_tracks`) the
+    last association's tracks are sized once more on the outlines snapped to the colour edges
+    (the cuts are made on the masks' own outlines, whose sizes ``cfg.resplit`` was chosen on).
+    Returns the views (as cut), all tracks, the records, their tracks and how many tracks were
+    not sized."""
     cutting = cfg.resplit is not None and cfg.masks_dir is None
     rounds = cfg.resplit.rounds if cutting else 0
     if cfg.circle_split is not None and cfg.masks_dir is None:
@@ -702,9 +715,7 @@ def find_fruits(
     for k in range(rounds + 1):
         obs = point_observations(world, files, views)
         tracks = associate(views, associate_config(cfg), world.points, obs)
-        records, kept, n_out = measure_tracks(
-            views, tracks, cloud, cfg, metric, progress, fits, colors
-        )
+        records, kept, n_out = measure_tracks(views, tracks, cloud, cfg, metric, progress, fits)
         records, kept, n_dup = drop_duplicates(records, kept, cfg.duplicate_frac)
         if k == rounds or not records:
             break
@@ -714,6 +725,11 @@ def find_fruits(
             break
         log.info("%d instance(s) held a second fruit; associating again", n_cut)
         views = cut
+    if colors is not None:
+        records, kept, n_out = measure_tracks(
+            views, tracks, cloud, cfg, metric, progress, colors=colors
+        )
+        records, kept, n_dup = drop_duplicates(records, kept, cfg.duplicate_frac)
     if n_dup:
         log.info("%d fruit(s) found twice (two tracks of one fruit) counted once", n_dup)
     return views, tracks, records, kept, n_out
