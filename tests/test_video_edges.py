@@ -2,8 +2,10 @@
 
 Truth: a sphere of 80 mm rendered (16 samples a pixel, then blurred and noisy) into six
 calibrated views at 0.9-1.1 m (about 55 px across); its masks are the pixels whose centres see
-it, eroded or dilated by one pixel as a segmenter's are. Without the snap a 1-px mask error is
-about 3 mm of diameter; with it the fit comes within a few tenths of a millimetre.
+it, eroded or dilated by one pixel as a segmenter's are. Measured: without the snap a 1-px mask
+error is 4.2-4.3 mm of diameter; with it the fit comes within 0.3-0.4 mm (the true mask: 0.01 mm
+unsnapped, 0.36 mm snapped: the L*a*b* half-way crossing of a blurred edge lies a little outside
+the half-coverage one).
 """
 
 from __future__ import annotations
@@ -87,7 +89,7 @@ def _diameter_error_mm(views, grow: int, snap: bool) -> float:
 def test_a_mask_a_pixel_off_is_sized_right_once_snapped(views, grow):
     raw = _diameter_error_mm(views, grow, snap=False)
     snapped = _diameter_error_mm(views, grow, snap=True)
-    # a pixel all round is 2 px of diameter: about 3 mm at 600 px focal and 0.9-1.1 m
+    # a pixel all round (the 3x3 square: 1-1.4 px) is about 4 mm at 600 px focal and 0.9-1.1 m
     assert 2.5 < abs(raw) < 4.5 and np.sign(raw) == grow
     assert abs(snapped) < 0.5
 

@@ -10,7 +10,10 @@ Outline pixels are the cracks of a binary mask: the midpoints between a mask pix
 4-neighbour outside it (sub-pixel: the true edge crosses between the two pixel centres). Cracks are
 only made between two pixels of the image, so where a mask touches the image border (the fruit goes
 on out of the picture) no outline is taken there; nor against pixels an observation marks as
-known occluders (the masks of fruits nearer the camera).
+known occluders (the masks of fruits nearer the camera). Given the view's colour
+(:attr:`OutlineObservation.color`) the free cracks are first moved onto the colour edge near them
+(:attr:`OutlineConfig.edges`, :mod:`pomona.video.edges`): a segmenter's mask edge lies off the
+limb by half a pixel or more.
 
 Occlusion by leaves or neighbouring fruit only ever cuts the visible mask *inside* the true
 silhouette. The fit uses that asymmetry: the residual ``e`` of a crack is its angular distance from
