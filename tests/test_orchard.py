@@ -302,3 +302,13 @@ def test_killed_worker_still_ends_with_every_tree_complete(orchard, tmp_path):
     assert all(o.worker.split(":")[1] != str(pids[victim]) for o in outcomes)
     for t in trees:
         assert (tmp_path / "out" / "trees" / t.key / "tree.json").is_file()
+
+
+def test_the_trees_key_holds_the_tracking_profile():
+    from pomona.rgbd.track import FIELD_VIEW_CORRELATION, track_profile
+
+    ideal = OrchardSettings(track=track_profile("ideal")).for_road("rgbd")["track"]
+    field = OrchardSettings(track=track_profile("field")).for_road("rgbd")["track"]
+    assert field["view_correlation"] == FIELD_VIEW_CORRELATION != ideal["view_correlation"]
+    assert OrchardSettings(track=False).for_road("rgbd")["track"] is False
+    json.dumps(field)

@@ -56,7 +56,7 @@ def register(subparsers) -> None:
         choices=SIZING_CHOICES,
         default="ideal",
         help="RGB-D road: the sizing profile, as pomona rgbd --sizing (ideal, default; field for "
-        "a real sensor's frames)",
+        "a real sensor's frames; it tracks with the field profile too)",
     )
     p.add_argument("--redo", action="store_true", help="run complete trees again too")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -81,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
     from pomona.pipelines.rgbd import RGBDConfig
     from pomona.report.orchard import write_orchard_report
     from pomona.rgbd.sizing_config import sizing_profile
+    from pomona.rgbd.track import track_profile
 
     if not getattr(args, "verbose", 0):  # Dask's INFO lines (workers starting, closing)
         logging.getLogger("distributed").setLevel(logging.WARNING)
@@ -92,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         rgbd=RGBDConfig(sizing=sizing_profile(args.sizing)),
         seed=args.seed,
         every=args.every,
-        track=not args.no_track,
+        track=False if args.no_track else track_profile(args.sizing),
     )
     out.mkdir(parents=True, exist_ok=True)
     with cluster_client(args.scheduler, args.workers) as client:

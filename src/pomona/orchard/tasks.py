@@ -36,6 +36,7 @@ from pomona.orchard.manifest import TreeSpec
 from pomona.pipelines.rgbd import RGBDConfig
 from pomona.pipelines.video import VideoConfig
 from pomona.records import one_per_fruit
+from pomona.rgbd.track import TrackOptions
 
 __all__ = ["FRUIT_FIELDS", "OrchardSettings", "TreeOutcome", "run_tree", "worker_id"]
 
@@ -68,15 +69,16 @@ class OrchardSettings:
         video: the video road's options (a row's ``marker_size_mm`` sets its marker side).
         seed: seed of the random parts; every tree uses it (frame ``i``: ``seed + i``).
         every: of an RGB-D recording (``.mkv``/``.bag``), every N-th frame.
-        track: join each fruit's views across a sequence's frames (RGB-D road); False: every
-            frame's fruits counted on their own.
+        track: join each fruit's views across a sequence's frames (RGB-D road; True, or the
+            tracker's options, e.g. :func:`pomona.rgbd.track.track_profile` of the sizing
+            profile); False: every frame's fruits counted on their own.
     """
 
     rgbd: RGBDConfig = field(default_factory=RGBDConfig)
     video: VideoConfig = field(default_factory=VideoConfig)
     seed: int = 0
     every: int = 1
-    track: bool = True
+    track: bool | TrackOptions = True
 
     def __post_init__(self) -> None:
         if self.every < 1:
@@ -89,7 +91,10 @@ class OrchardSettings:
         if road == "video":
             return {"video": to_jsonable(dataclasses.asdict(self.video))}
         rgbd = to_jsonable(dataclasses.asdict(self.rgbd))
-        return {"rgbd": rgbd, "seed": self.seed, "every": self.every, "track": self.track}
+        track = self.track
+        if not isinstance(track, bool):
+            track = to_jsonable(dataclasses.asdict(track))
+        return {"rgbd": rgbd, "seed": self.seed, "every": self.every, "track": track}
 
 
 @dataclass(frozen=True)
