@@ -129,8 +129,10 @@ class TrackOptions:
             held by the frame's fruits rather than 0.3: one merged fruit in a hundred found).
         view_correlation: the correlation of a fruit's views' errors, in [0, 1): a track of n
             views is uncertain by ``(1 + view_correlation (n - 1))`` times the inverse-variance
-            mean's variance, in its diameter and its centre (1 / n of it shared by every view:
-            n views never make it surer than ``view_correlation`` times one view's variance).
+            mean's variance, in its diameter and its centre: each view's error is taken as a
+            part shared by all views (``view_correlation`` of its variance) and a part its own,
+            so that n like views never make it surer than ``view_correlation`` times one view's
+            variance.
             Views share the errors of what they do not see anew: a fruit's shape and its
             colour at the mask's edge on the simulator's ideal sensor (0-0.3 tried on the
             benchmark and the validation set, colour and true masks: 0.2 puts 93-99 % of the
@@ -411,9 +413,7 @@ class _Joiner:
         return frames, len(order)
 
 
-def _fuse_diameters(
-    d: np.ndarray, s: np.ndarray, rho: float = VIEW_CORRELATION
-) -> tuple[float, float, np.ndarray]:
+def _fuse_diameters(d: np.ndarray, s: np.ndarray, rho: float) -> tuple[float, float, np.ndarray]:
     """(mean, std, used) of one track's view diameters ``d`` with uncertainties ``s``: the
     inverse-variance mean, views beyond ``OUTLIER_SIGMAS`` left out one by one (the worst
     first) while more than two remain, its uncertainty that of views correlated by ``rho``
@@ -456,9 +456,7 @@ def _poses(n: int, regs: list[tuple[int, int, Registration]]) -> tuple[np.ndarra
     return pose, group
 
 
-def _fuse_centre(
-    frames, pose, mem, used, rho: float = VIEW_CORRELATION
-) -> tuple[np.ndarray, np.ndarray]:
+def _fuse_centre(frames, pose, mem, used, rho: float) -> tuple[np.ndarray, np.ndarray]:
     """(centre, covariance) of one track in its group's reference frame: the information-
     weighted mean of the views ``used`` (each view's centre uncertain along its own camera's
     axes), its covariance that of views correlated by ``rho`` and widened by the Birge ratio
@@ -536,17 +534,17 @@ def track_fruits(frames: list[FrameFruits], options: TrackOptions | None = None)
     out_ds = [f.diameter_std.copy() for f in frames]
     views = [np.ones(len(f), dtype=int) for f in frames]
     fused: list[tuple[list[tuple[int, int]], np.ndarray]] = []  # (views used, ...) per track
+    rho = opts.view_correlation
     for mem in members:
         if len(mem) < 2:
             continue
         d = np.array([frames[k].diameters[i] for k, i in mem])
         s = np.array([frames[k].diameter_std[i] for k, i in mem])
-        mean, std, used = _fuse_diameters(d, s, opts.view_correlation)
+        mean, std, used = _fuse_diameters(d, s, rho)
         for k, i in mem:
             out_d[k][i], out_ds[k][i] = mean, std
             views[k][i] = int(used.sum())
         fused.append((mem, used))
-    rho = opts.view_correlation
     centres = [_fuse_centre(frames, pose, mem, used, rho) for mem, used in fused]
     for _ in range(POSE_ROUNDS):
         pose = _refine_poses(frames, pose, group, fused, centres)
