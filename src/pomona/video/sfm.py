@@ -76,14 +76,18 @@ class SfmConfig:
         refine_focal_length: with given intrinsics, let bundle adjustment refine the focal length
             (and the distortion of a model with any); without intrinsics both are always refined.
         threads: CPU threads (-1: all).
-        deterministic: the incremental mapper on one thread, so that the same images and
-            settings give the same model bit for bit (feature extraction and matching stay on
-            ``threads`` threads: with the images numbered in name order they repeat).
-            On several threads the mapper's choice of the initial image pair depends on which
-            thread finishes first, and Ceres adds the threads' sums in the order they finish
-            (large models: COLMAP's 50,000 residuals and up): the poses and points differ
-            from run to run, and the fruits with them. False: the mapper on ``threads``
-            threads, faster on more cores, not repeatable.
+        deterministic: matching and the incremental mapper on one thread, so that the same
+            images and settings give the same model bit for bit (feature extraction stays on
+            ``threads`` threads: with the images numbered in name order it repeats). On
+            several threads the mapper's choice of the initial image pair depends on which
+            thread finishes first, Ceres adds the threads' sums in the order they finish
+            (COLMAP's 50,000 residuals and up), and pycolmap 4.2.1's CPU matcher now and then
+            returns other matches for a few image pairs (at 1920x1080: 69 instead of 1,416
+            between neighbouring frames; the cause inside the wheel not traced): the poses
+            and points differ from run to run, and the fruits with them. Cost on 120
+            keyframes at 1920x1080, 2 cores: the same CPU time; matching up to 20 s and
+            mapping 20-30 s longer in wall time. False: both on ``threads`` threads, not
+            repeatable.
         min_registered_images: a model with fewer registered images is a failure.
         min_matches: verified matches an image pair needs to be used by the mapper.
         seed: random seed of COLMAP's RANSAC and mapper.
@@ -480,7 +484,7 @@ def _extract(pycolmap, db, image_dir, names, work, intrinsics, config, masks) ->
 
 def _match(pycolmap, db, names: tuple[str, ...], config: SfmConfig) -> None:
     opts = pycolmap.FeatureMatchingOptions()
-    opts.num_threads = config.threads
+    opts.num_threads = 1 if config.deterministic else config.threads
     opts.use_gpu = False
     opts.sift.max_ratio = config.max_ratio
     verify = pycolmap.TwoViewGeometryOptions()
