@@ -45,6 +45,14 @@ def test_tall_probability_limits():
     assert tall_probability(1.1, 0.02, (0.2, 0.05)) > 0.9  # a tall cultivar
 
 
+@pytest.mark.parametrize("ratio", [1.6, 2.0, 3.0])
+def test_tall_probability_beyond_every_aspect_the_prior_gives(ratio):
+    """An outline more elongated than the prior's extremes, known sharply (every likelihood
+    underflows): the likeliest extreme still decides, not the grid."""
+    assert tall_probability(ratio, 0.001, (-0.07, 0.1)) < 0.01  # the flattest apple explains it
+    assert tall_probability(ratio, 0.001, (0.2, 0.05)) > 0.99  # the tallest of a tall cultivar
+
+
 def _side_on(a, c, dist, cam=CAM):
     """(ids, depth): a fruit of revolution (equatorial half-axis ``a``, stem half-axis ``c``)
     at ``dist`` on the optical axis, its stem along the image's x axis."""

@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import logsumexp
 
 from pomona._jit import median, njit
 from pomona.camera import CameraIntrinsics
@@ -127,7 +128,16 @@ def tall_probability(ratio: float, ratio_sigma: float, aspect_prior: tuple[float
     per_k = prior * like.mean(axis=1)
     total = float(per_k.sum())
     if not total > 0:
-        return float(np.mean(log_k > 0))
+        # Every likelihood underflowed (a ratio many of its sigmas from any the prior gives):
+        # the same posterior in logs, where the likeliest aspects still win.
+        log_like = np.logaddexp(
+            -0.5 * ((x - np.abs(seen)) / s) ** 2, -0.5 * ((x + np.abs(seen)) / s) ** 2
+        )
+        log_post = -0.5 * _ASPECT_Z**2 + logsumexp(log_like, axis=1)
+        if not np.isfinite(log_post).any():
+            return float(prior[log_k > 0].sum() / prior.sum())
+        post = np.exp(log_post - log_post.max())
+        return float(post[log_k > 0].sum() / post.sum())
     return float(per_k[log_k > 0].sum() / total)
 
 
