@@ -100,3 +100,35 @@ def test_the_doubt_is_stated_where_the_outline_cannot_tell():
         assert plain == est
     # The flatter outline (axes 0.78 to one) is likelier a flat fruit's.
     assert share[False] < share[True]
+
+
+def test_the_doubt_is_the_rms_of_the_relative_error_among_outlines_of_that_ratio():
+    """Fruits of revolution from the prior, stems in any direction, their outline's axes noisy
+    as ``tall_doubt`` says (``mask_edge_px`` on a 24 px radius): among outlines of about the
+    same axis ratio the reading's relative error has the RMS the doubt states (the doubt
+    alone: no other error here)."""
+    f_px, tan_r, sig = 600.0, 0.04, 0.01
+    cfg = replace(field_sizing(), mask_edge_px=sig * tan_r * f_px)
+    w, (mu, sd) = cfg.minor_weight, cfg.silhouette.aspect_prior
+    rng = np.random.default_rng(7)
+    n = 8000
+    k, u = np.exp(rng.normal(mu, sd, n)), rng.random(n)
+    eq = np.exp(rng.normal(0, sig / math.sqrt(2), n))  # the equator is 1
+    stem = np.sqrt(u**2 + k**2 * (1 - u**2)) * np.exp(rng.normal(0, sig / math.sqrt(2), n))
+    big, small = np.maximum(eq, stem), np.minimum(eq, stem)
+    reading = big - w * (big - small)
+    rel_err = (reading - 1.0) / reading
+    ids, depth = _side_on(0.04, 0.04, 1.0)
+    sil = fit_silhouette(ids == 1, CAM, depth, config=cfg.silhouette)
+    sil = replace(sil, tan_radius=tan_r, tan_radius_std=0.0)
+    share = np.array(
+        [
+            tall_doubt(replace(sil, tan_axes=tan_r * np.array([a, b])), cfg, f_px)
+            for a, b in zip(eq, stem, strict=True)
+        ]
+    )
+    ratio = big / small
+    for lo, hi in ((1.02, 1.06), (1.06, 1.12), (1.12, 1.3)):
+        m = (ratio >= lo) & (ratio < hi)
+        z2 = float(np.mean(rel_err[m] ** 2) / np.mean(share[m] ** 2))
+        assert 0.75 < z2 < 1.3, (lo, hi, int(m.sum()), z2)
