@@ -312,3 +312,26 @@ def test_the_trees_key_holds_the_tracking_profile():
     assert field["view_correlation"] == FIELD_VIEW_CORRELATION != ideal["view_correlation"]
     assert OrchardSettings(track=False).for_road("rgbd")["track"] is False
     json.dumps(field)
+
+
+@pytest.mark.parametrize("profile", ["ideal", "field"])
+def test_batch_tracks_with_its_sizing_profile(monkeypatch, tmp_path, profile):
+    """``pomona batch --sizing field`` hands the trees the field tracking profile."""
+    import pomona.orchard as orch
+    from pomona.rgbd.track import track_profile
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def settings(**kw):
+        seen.update(kw)
+        raise Stop
+
+    monkeypatch.setattr(orch, "read_manifest", lambda *a, **k: [])
+    monkeypatch.setattr(orch, "OrchardSettings", settings)
+    with pytest.raises(Stop):
+        main(["batch", str(tmp_path / "m.csv"), "--out", str(tmp_path / "o"), "--sizing", profile])
+    assert seen["track"] == track_profile(profile)
+    assert seen["rgbd"].sizing.largest_width == (profile == "field")
