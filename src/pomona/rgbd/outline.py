@@ -113,6 +113,9 @@ def tall_probability(ratio: float, ratio_sigma: float, aspect_prior: tuple[float
     stem points in any direction. Such a fruit's outline always shows its equator as one axis;
     the other, the stem's, is ``sqrt(u^2 + k^2 (1 - u^2))`` of it at aspect ``k``, ``u`` the
     cosine of the view off the stem: the minor axis for a tall fruit, the major for a flat one.
+    The prior and the views are summed on a grid (81 aspects, 200 views): a ``ratio_sigma``
+    under about 0.001 reads the grid's points rather than the prior (at ratio 1.1 on the apple
+    prior: 0.16 at 0.01, 0.15 at 0.001, 0.12 at 0.0001).
     """
     mu, sd = aspect_prior
     log_k = mu + sd * _ASPECT_Z
