@@ -85,9 +85,9 @@ class SfmConfig:
             returns other matches for a few image pairs (at 1920x1080: 69 instead of 1,416
             between neighbouring frames; the cause inside the wheel not traced): the poses
             and points differ from run to run, and the fruits with them. Cost on 120
-            keyframes at 1920x1080, 2 cores: the same CPU time; matching up to 20 s and
-            mapping 20-30 s longer in wall time. False: both on ``threads`` threads, not
-            repeatable.
+            keyframes at 1920x1080, 2 cores: about the same CPU time (210 s against 190-200 s
+            at load 2-6); in wall time matching about 20 s and mapping 10-30 s longer.
+            False: both on ``threads`` threads, not repeatable.
         min_registered_images: a model with fewer registered images is a failure.
         min_matches: verified matches an image pair needs to be used by the mapper.
         seed: random seed of COLMAP's RANSAC and mapper.
