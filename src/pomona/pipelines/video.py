@@ -153,15 +153,14 @@ class VideoConfig:
             (:attr:`~pomona.video.outline.OutlineConfig.edges`: its settings; the colour kept
             only round the instances, :class:`~pomona.video.crops.ColorPatches`), in a last
             sizing of the tracks (the resplit's cuts are made on the masks' own outlines).
-            None: on for a segmenter, off for given instance maps. Off by default for now: on
-            the end-to-end test clip (``tests/test_pipeline_video.py``, 6 fruits) the colour
-            road's error / std RMS with it is 1.77, over that test's bound of 1.5. On the
-            validation videos
-            (``benchmarks/DECISIONS.md``) it took the colour segmenter's median diameter error
-            from 3.15 to 2.26 mm (bias -3.1 to -1.3 mm, RMSE 7.3 to 5.5 mm) and the Mask R-CNN's
-            from 3.61 to 1.53 mm (bias +1.0 to +0.3 mm, RMSE 6.9 to 6.7 mm), the counts within
-            two fruits; with the true masks, exact already, it made them worse (median 0.58 to
-            0.94 mm).
+            None (the default): on for a segmenter, off for given instance maps. Which tracks
+            are fruits is decided before it, and a fruit keeps its unsnapped size where the
+            snapped fit fails or moves its size farther than the snap reaches
+            (:func:`snapped_sizes`). On the validation videos (``benchmarks/DECISIONS.md``) it
+            took the colour segmenter's median diameter error from 3.15 to 2.11 mm (bias -3.1
+            to -1.0 mm, RMSE 7.3 to 5.8 mm) and the Mask R-CNN's from 3.61 to 1.72 mm (bias
+            +1.0 to -0.2 mm, RMSE 6.9 to 6.0 mm), the same fruits counted; with the true masks,
+            exact already, it made them worse (median 0.58 to 0.94 mm).
         mask_containment: the least share of an instance's pixels within a fruit's projected
             disc for it to join the fruit's track (:attr:`~pomona.video.associate.
             AssociateConfig.containment`). None: 0.8 for a segmenter (its masks of one fruit
@@ -212,7 +211,7 @@ class VideoConfig:
     mask_edge_px: float | None = None
     mask_bleed_px: float | None = None
     mask_misfit_px: float | None = None
-    snap_edges: bool | None = False
+    snap_edges: bool | None = None
     mask_containment: float | None = None
     duplicate_frac: float = 0.6
     circle_split: CircleSplitConfig | None = field(default_factory=CircleSplitConfig)
@@ -561,15 +560,20 @@ def _with_mask_edge(fit, track: FruitTrack, views: list[View], edge_px: float):
     half that in each coordinate."""
     if edge_px <= 0:
         return fit.diameter_std, fit.center_std
+    edge = edge_px * _metres_per_px(fit.center, track, views)
+    return float(np.hypot(fit.diameter_std, 2 * edge)), np.hypot(fit.center_std, edge)
+
+
+def _metres_per_px(center: np.ndarray, track: FruitTrack, views: list[View]) -> float:
+    """Metres a pixel spans at the median depth of ``center`` (world, metres) over the track's
+    views."""
     depth = np.median(
         [
-            (views[v].cam_from_world[:, :3] @ fit.center + views[v].cam_from_world[:, 3])[2]
+            (views[v].cam_from_world[:, :3] @ center + views[v].cam_from_world[:, 3])[2]
             for v, _ in track.members
         ]
     )
-    f = views[track.members[0][0]].intrinsics.fx
-    edge = edge_px * depth / f
-    return float(np.hypot(fit.diameter_std, 2 * edge)), np.hypot(fit.center_std, edge)
+    return float(depth / views[track.members[0][0]].intrinsics.fx)
 
 
 def _fit_sized(
@@ -655,27 +659,67 @@ def measure_tracks(
         if found is None:
             unsized += 1
             continue
-        fit, d_std, c_std = found
-        scores = [views[v].instances[i].score for v, i in t.members]
-        records.append(
-            make_record(
-                center=fit.center,
-                center_std=c_std,
-                diameter=fit.diameter,
-                diameter_std=d_std,
-                method="outline+points" if fit.n_points else "outline",
-                score=float(np.mean(scores)),
-                id=len(records) + 1,
-                label=views[t.members[0][0]].instances[t.members[0][1]].label,
-                n_points=fit.n_boundary_px + fit.n_points,
-                track=len(records) + 1,
-                views=fit.n_views,
-                reference="world",
-                seen_in=tuple(views[v].name for v, _ in t.members),
-            )
-        )
+        records.append(_track_record(found, t, views, len(records) + 1))
         kept.append(t)
     return records, kept, unsized
+
+
+def _track_record(found, t: FruitTrack, views: list[View], n: int) -> FruitRecord:
+    """The fruit record of track ``t`` sized by ``found`` (:func:`_fit_sized`'s fit and stated
+    stds), numbered ``n``."""
+    fit, d_std, c_std = found
+    scores = [views[v].instances[i].score for v, i in t.members]
+    return make_record(
+        center=fit.center,
+        center_std=c_std,
+        diameter=fit.diameter,
+        diameter_std=d_std,
+        method="outline+points" if fit.n_points else "outline",
+        score=float(np.mean(scores)),
+        id=n,
+        label=views[t.members[0][0]].instances[t.members[0][1]].label,
+        n_points=fit.n_boundary_px + fit.n_points,
+        track=n,
+        views=fit.n_views,
+        reference="world",
+        seen_in=tuple(views[v].name for v, _ in t.members),
+    )
+
+
+def snapped_sizes(
+    records: list[FruitRecord],
+    kept: list[FruitTrack],
+    views: list[View],
+    tracks: tuple[FruitTrack, ...],
+    cloud,
+    cfg: VideoConfig,
+    metric: bool,
+    colors: dict,
+    progress: Progress | None = None,
+) -> tuple[list[FruitRecord], int]:
+    """The counted fruits (``records`` of ``kept``, the tracks among all ``tracks``) sized again
+    on their outlines snapped to the colour edges (``colors`` as :func:`measure_tracks`).
+
+    Which tracks are fruits is decided before, on the masks' own outlines: the snap only sizes.
+    A fruit keeps its unsnapped size where the snapped fit fails, leaves the diameter range,
+    is too uncertain (:func:`_fit_sized`'s checks), or moves the fruit's image radius by more
+    than the snap's own reach (``outline.edges.search_px`` at the fruit's median depth): the
+    snap moves no outline point farther, so such a fit is another solution of the outline fit
+    (another share of the outline taken as limb or as a merged neighbour), not the edge's
+    correction. Returns the records, numbered as given, and how many kept their unsnapped
+    size."""
+    lo, hi = (v / 1000 for v in cfg.diameter_range_mm) if metric else (0.0, np.inf)
+    sized = _fit_tracks(kept, views, tracks, cloud, cfg, (lo, hi), None, progress, colors)
+    reach = outline_config(cfg).edges.search_px
+    out, n_kept = [], 0
+    for r, t, found in zip(records, kept, sized, strict=True):
+        moved = np.inf if found is None else 0.5 * abs(found[0].diameter - r.diameter)
+        if moved > reach * _metres_per_px(r.center, t, views):
+            out.append(r)
+            n_kept += 1
+        else:
+            out.append(_track_record(found, t, views, r.id))
+    return out, n_kept
 
 
 def drop_duplicates(
@@ -705,8 +749,9 @@ def find_fruits(
     """Associate the views' instances, size the tracks, and (for a segmenter's masks, with
     ``cfg.resplit``) cut each sized fruit's instances to its projected outline and do both
     again; a fruit found twice counted once. With ``colors`` (as :func:`measure_tracks`) the
-    last association's tracks are sized once more on the outlines snapped to the colour edges
-    (the cuts are made on the masks' own outlines, whose sizes ``cfg.resplit`` was chosen on).
+    fruits so found are sized once more on the outlines snapped to the colour edges
+    (:func:`snapped_sizes`; the cuts and the count are made on the masks' own outlines, whose
+    sizes ``cfg.resplit`` and ``cfg.duplicate_frac`` were chosen on).
     Returns the views (as cut), all tracks, the records, their tracks and how many tracks were
     not sized."""
     cutting = cfg.resplit is not None and cfg.masks_dir is None
@@ -728,11 +773,11 @@ def find_fruits(
             break
         log.info("%d instance(s) held a second fruit; associating again", n_cut)
         views = cut
-    if colors is not None:
-        records, kept, n_out = measure_tracks(
-            views, tracks, cloud, cfg, metric, progress, colors=colors
+    if colors is not None and records:
+        records, n_kept = snapped_sizes(
+            records, kept, views, tracks, cloud, cfg, metric, colors, progress
         )
-        records, kept, n_dup = drop_duplicates(records, kept, cfg.duplicate_frac)
+        log.info("%d fruit(s) sized on the masks' own outlines (the snapped fit failed)", n_kept)
     if n_dup:
         log.info("%d fruit(s) found twice (two tracks of one fruit) counted once", n_dup)
     return views, tracks, records, kept, n_out
