@@ -183,6 +183,48 @@ def test_a_fruit_found_twice_is_counted_once():
         VideoConfig(duplicate_frac=1.5)
 
 
+def test_the_snap_only_resizes_fruits_within_its_reach(monkeypatch):
+    from types import SimpleNamespace
+
+    import pomona.pipelines.video as pv
+    from pomona.records import make_record
+    from pomona.video.associate import FruitTrack
+
+    # one view 1.5 m in front of the fruits, f = 500 px: 3 mm a pixel, so the snap's 2 px
+    # search moves a radius by 6 mm at most (a diameter by 12 mm)
+    inst = SimpleNamespace(score=0.9, label="fruit")
+    view = SimpleNamespace(
+        cam_from_world=np.hstack([np.eye(3), [[0.0], [0.0], [1.5]]]),
+        intrinsics=SimpleNamespace(fx=500.0),
+        instances=[inst] * 3,
+        name="k0",
+    )
+    tracks = [FruitTrack(members=((0, i),), center=np.zeros(3), radius=0.04) for i in range(3)]
+
+    def rec(k):
+        return make_record(
+            center=np.zeros(3), center_std=np.full(3, 0.002), diameter=0.08, diameter_std=0.004,
+            method="outline", score=0.9, id=k + 1, views=3, reference="world",
+        )  # fmt: skip
+
+    records = [rec(k) for k in range(3)]
+
+    def fit(d):
+        sphere = SimpleNamespace(
+            center=np.full(3, 0.001), diameter=d, n_points=0, n_boundary_px=50, n_views=3
+        )
+        return sphere, 0.003, np.full(3, 0.001)
+
+    # failed, 4 mm larger (within reach), 20 mm smaller (beyond: another solution)
+    monkeypatch.setattr(pv, "_fit_tracks", lambda *a, **k: [None, fit(0.084), fit(0.06)])
+    out, n_kept = pv.snapped_sizes(
+        records, tracks, [view], tuple(tracks), None, VideoConfig(), True, {}
+    )
+    assert n_kept == 2 and [r.id for r in out] == [1, 2, 3]
+    assert [r.diameter for r in out] == pytest.approx([0.08, 0.084, 0.08])
+    assert out[1].diameter_std == pytest.approx(0.003) and out[2].diameter_std == 0.004
+
+
 def test_association_settings_follow_the_masks():
     from pomona.pipelines.video import associate_config
 
