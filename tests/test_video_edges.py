@@ -185,3 +185,22 @@ def test_clear_errors(views):
     bad = [OutlineObservation(c, INTR, mask=mm, color=im[:, :-2]) for c, mm, im in views]
     with pytest.raises(InputError, match="observation 0: color must be"):
         fit_outline_sphere(bad)
+
+
+@pytest.mark.parametrize(
+    "flags, snap, on_segmenter, on_masks",
+    [([], None, True, False), (["--snap-edges", "off"], False, False, False),
+     (["--snap-edges", "on"], True, True, True)],
+)  # fmt: skip
+def test_snap_edges_flag(flags, snap, on_segmenter, on_masks):
+    from dataclasses import replace
+
+    from pomona.cli.main import build_parser
+    from pomona.cli.video import config_from_args
+    from pomona.pipelines.video import snapping
+
+    args = build_parser().parse_args(["video", "v.mp4", "--out", "o", *flags])
+    cfg = config_from_args(args)
+    assert cfg.snap_edges is snap
+    assert snapping(cfg) is on_segmenter
+    assert snapping(replace(cfg, masks_dir="maps")) is on_masks

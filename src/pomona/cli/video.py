@@ -78,6 +78,13 @@ def register(subparsers) -> None:
         "as well as the outlines (slower)",
     )
     p.add_argument(
+        "--snap-edges",
+        choices=["auto", "on", "off"],
+        default="auto",
+        help="move the masks' free outlines onto the keyframes' colour edges (within 2 px) "
+        "before the counted fruits are sized (auto: on for a segmenter, off for --masks)",
+    )
+    p.add_argument(
         "--matcher",
         choices=["auto", "sequential", "exhaustive"],
         default="auto",
@@ -123,6 +130,7 @@ def config_from_args(args: argparse.Namespace):
         scale=ScaleConfig(marker_side_m=side, dictionary=args.marker_dict),
         ball=ball,
         dense=DenseConfig() if args.dense else None,
+        snap_edges={"auto": None, "on": True, "off": False}[args.snap_edges],
         diameter_range_mm=tuple(args.diameter_range_mm),
         seed=args.seed,
     )
