@@ -233,3 +233,36 @@ def test_association_settings_follow_the_masks():
     assert associate_config(VideoConfig(masks_dir="maps")).containment == given
     assert associate_config(VideoConfig(mask_containment=0.6)).containment == 0.6
     assert associate_config(VideoConfig(masks_dir="maps", mask_containment=0.6)).containment == 0.6
+
+
+@pytest.mark.parametrize("aspect, widened", [(1.3, True), (0.85, False)])
+def test_tall_doubt_widens_a_tall_fruits_std_after_the_cut(monkeypatch, aspect, widened):
+    """A tall spheroid's stated std takes the gap to the sphere model's diameter in quadrature
+    (only after the max_relative_std cut: a fruit sized without it stays sized)."""
+    from types import SimpleNamespace
+
+    import pomona.pipelines.video as pv
+
+    fit = SimpleNamespace(
+        diameter=0.064,
+        diameter_std=0.003,
+        center_std=np.full(3, 0.002),
+        aspect=aspect,
+        sphere_radius=0.036,
+        center=np.zeros(3),
+    )
+    monkeypatch.setattr(pv, "outline_observations", lambda *a: [])
+    monkeypatch.setattr(pv, "_track_points", lambda t, cloud: (None, None))
+    monkeypatch.setattr(pv, "fit_outline_sphere", lambda *a, **k: fit)
+    cfg = VideoConfig(max_relative_std=0.05)
+    outline = outline_config(cfg)
+    args = (None, [], (), None, cfg, outline, 0.0, (0.03, 0.14), None)
+    _, d_std, _ = pv._fit_sized(*args)
+    gap = 2 * 0.036 * outline.sphere_bias - 0.064
+    assert d_std == pytest.approx(np.hypot(0.003, gap) if widened else 0.003)
+    if widened:
+        assert d_std > 0.05 * 0.064  # over the cut, yet still sized
+    _, plain, _ = pv._fit_sized(
+        *args[:4], VideoConfig(tall_doubt=False, max_relative_std=0.05), *args[5:]
+    )
+    assert plain == pytest.approx(0.003)
