@@ -648,7 +648,6 @@ def measure_tracks(
     metric: bool,
     progress: Progress | None = None,
     fits: dict | None = None,
-    colors: dict | None = None,
 ) -> tuple[list[FruitRecord], list[FruitTrack], int]:
     """One record per track seen in ``cfg.min_views`` keyframes or more, sized from its
     outlines (and its dense points) within ``cfg.max_relative_std``. Returns the records, their
@@ -656,15 +655,13 @@ def measure_tracks(
     uncertain, or outside the diameter range). ``fits``: sizes found already, by what each
     depends on (:func:`pomona.video.associate.outline_parts`; kept by the caller across
     passes: a track whose instances and occluders are the same objects is not fitted again).
-    ``colors``: each view's colour round its instances, by name (:func:`keyframe_colors`), for
-    the outline fit's edge snap; None: the masks' outlines as they are. Without a metric scale (``metric`` False) sizes are in model units and no size range
+    Without a metric scale (``metric`` False) sizes are in model units and no size range
     applies."""
-    records, kept, unsized = [], [], 0
-    lo, hi = (v / 1000 for v in cfg.diameter_range_mm) if metric else (0.0, np.inf)
+    records, kept = [], []
     multi = [t for t in tracks if t.multi_view]
     unsized = sum(t.n_views < cfg.min_views for t in multi)
     multi = [t for t in multi if t.n_views >= cfg.min_views]
-    sized = _fit_tracks(multi, views, tracks, cloud, cfg, (lo, hi), fits, progress, colors)
+    sized = _fit_tracks(multi, views, tracks, cloud, cfg, _size_range(cfg, metric), fits, progress)
     for t, found in zip(multi, sized, strict=True):
         if found is None:
             unsized += 1
@@ -672,6 +669,12 @@ def measure_tracks(
         records.append(_track_record(found, t, views, len(records) + 1))
         kept.append(t)
     return records, kept, unsized
+
+
+def _size_range(cfg: VideoConfig, metric: bool) -> tuple[float, float]:
+    """The diameters (metres) a fruit may have: ``cfg.diameter_range_mm``, or any without a
+    metric scale."""
+    return tuple(v / 1000 for v in cfg.diameter_range_mm) if metric else (0.0, np.inf)
 
 
 def _track_record(found, t: FruitTrack, views: list[View], n: int) -> FruitRecord:
@@ -708,7 +711,7 @@ def snapped_sizes(
     progress: Progress | None = None,
 ) -> tuple[list[FruitRecord], int]:
     """The counted fruits (``records`` of ``kept``, the tracks among all ``tracks``) sized again
-    on their outlines snapped to the colour edges (``colors`` as :func:`measure_tracks`).
+    on their outlines snapped to the colour edges (``colors``: :func:`keyframe_colors`).
 
     Which tracks are fruits is decided before, on the masks' own outlines: the snap only sizes.
     A fruit keeps its unsnapped size where the snapped fit fails, leaves the diameter range,
@@ -718,8 +721,9 @@ def snapped_sizes(
     (another share of the outline taken as limb or as a merged neighbour), not the edge's
     correction. Returns the records, numbered as given, and how many kept their unsnapped
     size."""
-    lo, hi = (v / 1000 for v in cfg.diameter_range_mm) if metric else (0.0, np.inf)
-    sized = _fit_tracks(kept, views, tracks, cloud, cfg, (lo, hi), None, progress, colors)
+    sized = _fit_tracks(
+        kept, views, tracks, cloud, cfg, _size_range(cfg, metric), None, progress, colors
+    )
     reach = outline_config(cfg).edges.search_px
     out, n_kept = [], 0
     for r, t, found in zip(records, kept, sized, strict=True):
@@ -758,7 +762,7 @@ def find_fruits(
 ):
     """Associate the views' instances, size the tracks, and (for a segmenter's masks, with
     ``cfg.resplit``) cut each sized fruit's instances to its projected outline and do both
-    again; a fruit found twice counted once. With ``colors`` (as :func:`measure_tracks`) the
+    again; a fruit found twice counted once. With ``colors`` (:func:`keyframe_colors`) the
     fruits so found are sized once more on the outlines snapped to the colour edges
     (:func:`snapped_sizes`; the cuts and the count are made on the masks' own outlines, whose
     sizes ``cfg.resplit`` and ``cfg.duplicate_frac`` were chosen on).
