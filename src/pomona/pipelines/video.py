@@ -476,12 +476,14 @@ def snapping(cfg: VideoConfig) -> bool:
     return cfg.snap_edges if cfg.snap_edges is not None else cfg.masks_dir is None
 
 
-def keyframe_colors(views: list[View], files: list[str], kf: Keyframes, und, pad: int) -> dict:
-    """Each view's keyframe colour (undistorted like its masks) kept ``pad`` pixels round its
-    instances' boxes (:class:`~pomona.video.crops.ColorPatches`), by view name."""
+def keyframe_colors(views: list[View], images, pad: int) -> dict:
+    """Each view's keyframe colour kept ``pad`` pixels round its instances' boxes
+    (:class:`~pomona.video.crops.ColorPatches`), by view name (``images``: each view's
+    (H, W, 3) uint8 RGB keyframe, undistorted like its masks, in the views' order; taken one at
+    a time)."""
     return {
-        v.name: ColorPatches.around(und.image(read_rgb(kf.image_dir / f)), v.instances, pad)
-        for v, f in zip(views, files, strict=True)
+        v.name: ColorPatches.around(img, v.instances, pad)
+        for v, img in zip(views, images, strict=True)
     }
 
 
@@ -860,12 +862,16 @@ def run_video(
         config = without_sizes(config)
     und = undistorter(world)
     views, files = keyframe_views(world, kf, instances, und)
+    cloud, dviews = None, []
+    if config.dense is not None:
+        cloud, dviews = dense_cloud(world, views, files, kf, und, config.dense)
     colors = None
     if snapping(config):
-        colors = keyframe_colors(views, files, kf, und, config.outline.edges.reach_px)
-    cloud = None
-    if config.dense is not None:
-        cloud, _ = dense_cloud(world, views, files, kf, und, config.dense)
+        # the dense views hold the undistorted keyframes already
+        images = [d.image for d in dviews] or (und.image(read_rgb(kf.image_dir / f)) for f in files)
+        colors = keyframe_colors(views, images, config.outline.edges.reach_px)
+        del images
+    del dviews
     views, tracks, records, kept, n_out = find_fruits(
         world, views, files, cloud, config, metric, progress, colors
     )
