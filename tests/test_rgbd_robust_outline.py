@@ -39,7 +39,12 @@ def test_search_finds_the_colour_edge_of_a_mask_off_either_way(shift):
     img = _disc_image(c, r)
     yy, xx = np.mgrid[:200, :200]
     mask = (xx - c[0]) ** 2 + (yy - c[1]) ** 2 < (r + shift) ** 2
-    found = _radius_after(lambda p, n, i: search_edges(p, n, i, search_px=4.0), mask, img, c)
+
+    def search(p, n, i):
+        off = search_edges(p, n, i, search_px=4.0)
+        return np.where(np.isnan(off), CONTOUR_BIAS_PX, off)
+
+    found = _radius_after(search, mask, img, c)
     assert abs(found - r) < 0.15
     # The outward-only snap cannot pull in a mask grown over the background.
     outward = _radius_after(snap_to_edges, mask, img, c)
@@ -60,7 +65,7 @@ def test_search_leaves_a_cut_across_the_fruit_alone():
     on_chord = (np.abs(cnt[:, 0] - 119) < 0.5) & (np.abs(cnt[:, 1] - c[1]) < 25)
     off = search_edges(cnt.astype(float), nrm, img, search_px=4.0)
     assert on_chord.sum() > 30
-    assert np.all(off[on_chord] == CONTOUR_BIAS_PX)
+    assert np.all(np.isnan(off[on_chord]))
 
 
 def _tilted_spheroid(a, c, tilt, dist, cam=CAM):

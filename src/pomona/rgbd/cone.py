@@ -318,9 +318,10 @@ def _checked_prior(center_prior) -> tuple[np.ndarray, float] | None:
 
 def _snap(pts: np.ndarray, normals: np.ndarray, color: np.ndarray, cfg: SilhouetteConfig):
     """:func:`snap_to_edges` (or, with ``snap_search_px``, :func:`search_edges`) with the
-    config's snap options."""
+    config's snap options: (M,) offsets, pixels; where no edge is found, the offset from a pixel
+    centre to the mask's outline (:data:`CONTOUR_BIAS_PX`)."""
     if cfg.snap_search_px > 0:
-        return search_edges(
+        off = search_edges(
             pts,
             normals,
             color,
@@ -328,6 +329,7 @@ def _snap(pts: np.ndarray, normals: np.ndarray, color: np.ndarray, cfg: Silhouet
             margin_px=cfg.snap_margin_px,
             min_contrast=cfg.snap_min_contrast,
         )
+        return np.where(np.isnan(off), CONTOUR_BIAS_PX, off)
     return snap_to_edges(
         pts,
         normals,

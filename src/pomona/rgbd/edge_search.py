@@ -18,7 +18,7 @@ import math
 import numpy as np
 
 from pomona._jit import njit
-from pomona.rgbd.edges import CONTOUR_BIAS_PX, lab_inputs, lab_profile
+from pomona.rgbd.edges import lab_inputs, lab_profile
 
 __all__ = ["search_edges"]
 
@@ -37,10 +37,9 @@ def search_edges(
     min_contrast: float = 12.0,
 ) -> np.ndarray:
     """(M,) offsets in pixels along ``normals`` from contour ``points`` to the colour edge,
-    within ``[-search_px, search_px]``; :data:`pomona.rgbd.edges.CONTOUR_BIAS_PX` (the outline of a
-    mask rasterised at pixel centres) where the colours ``search_px + margin_px`` inside and
-    outside differ by under ``min_contrast`` (L*a*b* units), or the steepest fall is under a
-    quarter of that difference (no edge there: a mask cut across the fruit itself).
+    within ``[-search_px, search_px]``; NaN where no edge is found: the colours ``search_px +
+    margin_px`` inside and outside differ by under ``min_contrast`` (L*a*b* units), or the
+    steepest fall is under a quarter of that difference (a mask cut across the fruit itself).
 
     Args:
         points: (M, 2) float pixel (u, v) of contour pixels; normals: (M, 2) unit outward.
@@ -70,7 +69,7 @@ def _search(lab, points, normals, t, search_px, min_contrast):
     m, n_t = points.shape[0], len(t)
     prof = np.empty((n_t, 3))
     f = np.empty(n_t)
-    out = np.full(m, CONTOUR_BIAS_PX)
+    out = np.full(m, np.nan)
     half, side = _HALF, _SIDE
     for i in range(m):
         lab_profile(lab, points[i, 0], points[i, 1], normals[i, 0], normals[i, 1], t, prof)

@@ -27,7 +27,6 @@ from scipy.spatial import cKDTree
 
 from pomona.errors import InputError
 from pomona.rgbd.edge_search import search_edges
-from pomona.rgbd.edges import CONTOUR_BIAS_PX
 
 __all__ = ["EdgeSnapConfig", "crack_normals", "snap_outline"]
 
@@ -182,8 +181,7 @@ def snap_outline(
         margin_px=cfg.margin_px,
         min_contrast=cfg.min_contrast,
     )
-    # search_edges' "no edge here" is exactly CONTOUR_BIAS_PX: those cracks stay.
-    found = off != CONTOUR_BIAS_PX
+    found = ~np.isnan(off)  # no edge found: those cracks stay
     idx = np.flatnonzero(free)[found]
     off = _smoothed(pts[idx], off[found], cfg.smooth_px)
     out[idx] += off[:, None] * normals[idx]
