@@ -236,7 +236,7 @@ def test_association_settings_follow_the_masks():
 
 
 @pytest.mark.parametrize("aspect, widened", [(1.3, True), (0.85, False)])
-def test_tall_doubt_widens_a_tall_fruits_std_after_the_cut(monkeypatch, aspect, widened):
+def test_spheroid_doubt_widens_a_tall_fruits_std_after_the_cut(monkeypatch, aspect, widened):
     """A tall spheroid's stated std takes the gap to the sphere model's diameter in quadrature
     (only after the max_relative_std cut: a fruit sized without it stays sized)."""
     from types import SimpleNamespace
@@ -263,6 +263,6 @@ def test_tall_doubt_widens_a_tall_fruits_std_after_the_cut(monkeypatch, aspect, 
     if widened:
         assert d_std > 0.05 * 0.064  # over the cut, yet still sized
     _, plain, _ = pv._fit_sized(
-        *args[:4], VideoConfig(tall_doubt=False, max_relative_std=0.05), *args[5:]
+        *args[:4], VideoConfig(spheroid_doubt=False, max_relative_std=0.05), *args[5:]
     )
     assert plain == pytest.approx(0.003)

@@ -182,7 +182,7 @@ class VideoConfig:
             (:func:`pomona.video.resplit.split_by_spheres`); None: one pass.
         max_relative_std: a fruit whose diameter's standard uncertainty exceeds this share of
             the diameter is not counted as sized (reported among the unsized).
-        tall_doubt: a counted fruit whose spheroid came out taller than wide (aspect above 1)
+        spheroid_doubt: a counted fruit whose spheroid came out taller than wide (aspect above 1)
             has its stated diameter std widened by the gap to the sphere model's diameter
             (outline sphere times ``outline.sphere_bias``): on the validation videos 4 of the 5
             fruits that leaves hid in every view, sized 16-26 mm short, had a tall spheroid
@@ -223,7 +223,7 @@ class VideoConfig:
     circle_split: CircleSplitConfig | None = field(default_factory=CircleSplitConfig)
     resplit: ResplitConfig | None = field(default_factory=ResplitConfig)
     max_relative_std: float = 0.25
-    tall_doubt: bool = True
+    spheroid_doubt: bool = True
     fit_threads: int = -1
     seed: int = 0
 
@@ -603,7 +603,7 @@ def _fit_sized(
     lo, hi = size_range
     if not lo <= fit.diameter <= hi or d_std > cfg.max_relative_std * fit.diameter:
         return None
-    if cfg.tall_doubt and fit.aspect > 1.0:
+    if cfg.spheroid_doubt and fit.aspect > 1.0:
         d_sphere = 2.0 * fit.sphere_radius * outline.sphere_bias
         d_std = float(np.hypot(d_std, d_sphere - fit.diameter))
     return fit, d_std, c_std
