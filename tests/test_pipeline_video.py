@@ -252,7 +252,7 @@ def test_spheroid_doubt_widens_a_tall_fruits_std_after_the_cut(monkeypatch, aspe
         center=np.zeros(3),
     )
     monkeypatch.setattr(pv, "outline_observations", lambda *a: [])
-    monkeypatch.setattr(pv, "_track_points", lambda t, cloud: (None, None))
+    monkeypatch.setattr(pv, "_track_points", lambda *a: (None, None))
     monkeypatch.setattr(pv, "fit_outline_sphere", lambda *a, **k: fit)
     cfg = VideoConfig(max_relative_std=0.05)
     outline = outline_config(cfg)

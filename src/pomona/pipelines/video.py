@@ -48,8 +48,10 @@ from pomona.video.crops import ColorPatches, CropInstance
 from pomona.video.dense import (
     DenseConfig,
     DenseView,
+    agreeing_points,
     dense_fruit_cloud,
     depth_range_from_points,
+    surface_residuals,
 )
 from pomona.video.frames import FrameSource, camera_guess, open_frames, read_rgb
 from pomona.video.keyframes import KeyframeConfig, every_nth, select_keyframes
@@ -507,15 +509,60 @@ def dense_cloud(world: Reconstruction, views, files, kf: Keyframes, und, dense: 
         return None, dviews
 
 
-def _track_points(track: FruitTrack, cloud):
-    """The dense points measured inside the track's instances, and their sigmas."""
+def _track_points(track: FruitTrack, cloud, views: list[View], least: int = 20):
+    """The dense points of the track's fruit and their sigmas: those whose pixel in the view
+    that measured them lies in the track's instance there, in the views as they are now (the
+    circle split and the resplit cut and renumber instances after the cloud was made: the
+    cloud's instance ids name the masks it was matched under, not these); None, None below
+    ``least`` points."""
     if cloud is None or not len(cloud):
         return None, None
-    key = cloud.labels[:, 0].astype(np.int64) * 1_000_000 + cloud.labels[:, 1]
-    sel = np.isin(key, [v * 1_000_000 + i + 1 for v, i in track.members])
-    if sel.sum() < 20:
+    keep = np.zeros(len(cloud), bool)
+    for v, i in track.members:
+        sel = np.flatnonzero(cloud.labels[:, 0] == v)
+        if not len(sel):
+            continue
+        view = views[v]
+        xc = cloud.points[sel] @ view.cam_from_world[:, :3].T + view.cam_from_world[:, 3]
+        front = xc[:, 2] > 0
+        uv = np.rint(view.intrinsics.project(xc[front])).astype(np.int64)
+        h, w = view.intrinsics.height, view.intrinsics.width
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        idx, uv = sel[front][ok], uv[ok]
+        keep[idx[view.instances[i].mask[uv[:, 1], uv[:, 0]]]] = True
+    if keep.sum() < least:
         return None, None
-    return cloud.points[sel], cloud.sigma[sel]
+    return cloud.points[keep], cloud.sigma[keep]
+
+
+def _with_points(fit, d_std, obs, outline, pts, sig, dense: DenseConfig, t, views, edge_px):
+    """The outline fit ``fit`` (stated diameter std ``d_std``, metres) refined with the fruit's
+    dense points that agree with its surface within their measured noise
+    (:func:`~pomona.video.dense.agreeing_points`, the sigmas scaled to it), or None to keep
+    ``fit``: too few agree, the fit with them fails, or moves the diameter by more than twice
+    ``d_std`` (then the points are a neighbour's, a leaf's, or SGBM's pull inside the outline,
+    not this fruit's surface). The points refine a fruit the outlines establish; they never
+    remove it. Returns the fit and its stated stds: the diameter's widened by the shift, never
+    above ``d_std`` (the fruit's outline std, on which its count was decided)."""
+    bias = outline.spheroid_bias if fit.model == "spheroid" else outline.sphere_bias
+    semi = fit.radius / bias if fit.model == "spheroid" else fit.sphere_radius
+    res = surface_residuals(pts, fit.center, semi, fit.aspect, fit.axis)
+    agree, factor = agreeing_points(res, sig, dense.gate_sigmas)
+    if agree.sum() < dense.fruit_min_points:
+        return None
+    try:
+        refined = fit_outline_sphere(
+            obs, outline, points=pts[agree], point_sigma=sig[agree] * factor
+        )
+    except (InputError, FitError) as exc:
+        log.debug("fruit with %d views: the fit with its points failed (%s)", len(t.members), exc)
+        return None
+    shift = abs(refined.diameter - fit.diameter)
+    if shift > 2.0 * d_std:
+        return None
+    r_std, c_std = _with_mask_edge(refined, t, views, edge_px)
+    # never stated more uncertain than the outline fit alone (the cut was made on that)
+    return refined, min(float(np.hypot(r_std, shift)), d_std), c_std
 
 
 def point_observations(rec: Reconstruction, files: list[str], views: list[View]) -> list:
@@ -591,11 +638,12 @@ def _fit_sized(
     """The track's outline fit with its stated stds, or None when it fails, lies outside
     ``size_range`` (metres) or is more uncertain than ``cfg.max_relative_std`` (``parts``: its
     :func:`~pomona.video.associate.outline_parts`, or None; ``colors``: the views' colour for
-    the edge snap, by name, or None)."""
+    the edge snap, by name, or None). With ``cloud`` the fruit so found is refined with its
+    dense points where they agree with it (:func:`_with_points`): which tracks are fruits is
+    the outlines' decision alone."""
     obs = outline_observations(t, views, tracks, parts, colors)
-    pts, sig = _track_points(t, cloud)
     try:
-        fit = fit_outline_sphere(obs, outline, points=pts, point_sigma=sig)
+        fit = fit_outline_sphere(obs, outline)
     except (InputError, FitError) as exc:
         log.debug("fruit with %d views not sized: %s", len(t.members), exc)
         return None
@@ -603,6 +651,12 @@ def _fit_sized(
     lo, hi = size_range
     if not lo <= fit.diameter <= hi or d_std > cfg.max_relative_std * fit.diameter:
         return None
+    dense = cfg.dense or DenseConfig()
+    pts, sig = _track_points(t, cloud, views, dense.fruit_min_points)
+    if pts is not None:
+        better = _with_points(fit, d_std, obs, outline, pts, sig, dense, t, views, edge_px)
+        if better is not None and lo <= better[0].diameter <= hi:
+            fit, d_std, c_std = better
     if cfg.spheroid_doubt and fit.aspect > 1.0:
         d_sphere = 2.0 * fit.sphere_radius * outline.sphere_bias
         d_std = float(np.hypot(d_std, d_sphere - fit.diameter))

@@ -59,6 +59,7 @@ __all__ = [
     "FruitCloud",
     "PairPoints",
     "PaperRansacConfig",
+    "agreeing_points",
     "dense_fruit_cloud",
     "depth_range_from_points",
     "fuse_points",
@@ -68,6 +69,7 @@ __all__ = [
     "patchmatch_available",
     "points_per_fruit",
     "select_pairs",
+    "surface_residuals",
 ]
 
 _SGBM_MODES = {
@@ -205,6 +207,9 @@ class DenseConfig:
         min_views: fusion: least number of distinct images whose matching agrees on a point
             (the pair's own two count).
         voxel_size_m: fused points within one voxel of this edge are merged (None: no merging).
+        fruit_min_points: fewest fused points of a fruit for them to join its fit.
+        gate_sigmas: a fruit's points join its fit only within this many of their measured
+            sigmas of the surface its outlines give (:func:`agreeing_points`).
     """
 
     depth_range_m: tuple[float, float] | None = None
@@ -233,6 +238,8 @@ class DenseConfig:
     max_depth_rel: float = 0.005
     min_views: int = 3
     voxel_size_m: float | None = 0.0015
+    fruit_min_points: int = 20
+    gate_sigmas: float = 3.0
 
     def __post_init__(self) -> None:
         if self.depth_range_m is not None:
@@ -280,6 +287,8 @@ class DenseConfig:
             )
         if self.mask_erode_px < 0 or (self.mask_margin_px or 0) < 0:
             raise InputError("DenseConfig: mask_erode_px and mask_margin_px must be >= 0")
+        if self.fruit_min_points < 1 or not self.gate_sigmas > 0:
+            raise InputError("DenseConfig: fruit_min_points must be >= 1 and gate_sigmas > 0")
 
     def depth_range(self) -> tuple[float, float]:
         """``depth_range_m``, or :class:`InputError` when it was not set."""
@@ -887,6 +896,48 @@ def dense_fruit_cloud(
         sum(len(p.points) for p in matched),
     )
     return fuse_points(matched, views, config)
+
+
+# --- a fruit's points against its outline fit --------------------------------------------------
+def surface_residuals(
+    points: np.ndarray,
+    center: np.ndarray,
+    semi_axis: float,
+    aspect: float = 1.0,
+    axis: np.ndarray | None = None,
+) -> np.ndarray:
+    """(N,) signed distances (metres, positive outside) of ``points`` (N, 3) from the spheroid of
+    ``center`` (3,), equatorial ``semi_axis`` and polar ``aspect * semi_axis`` about ``axis``
+    (3,) (None: a sphere), along the rays from the centre (exact on a sphere, first order in the
+    distance on a spheroid)."""
+    d = np.asarray(points, dtype=np.float64) - np.asarray(center, dtype=np.float64)
+    n = np.maximum(np.linalg.norm(d, axis=1), 1e-12)
+    if axis is None or aspect == 1.0:
+        return n - semi_axis
+    u = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    h = d @ u
+    rho2 = np.maximum(n**2 - h**2, 0.0)
+    t = 1.0 / np.sqrt(rho2 / semi_axis**2 + h**2 / (aspect * semi_axis) ** 2)
+    return n * (1.0 - t)
+
+
+def agreeing_points(
+    residuals: np.ndarray, sigma: np.ndarray, gate_sigmas: float
+) -> tuple[np.ndarray, float]:
+    """Which of a fruit's dense points agree with the surface its outlines give, and by how much
+    their stated sigmas understate their error there.
+
+    ``residuals`` (N,) metres from that surface (:func:`surface_residuals`), ``sigma`` (N,)
+    metres. The points' measured noise is the robust spread of ``residuals / sigma`` about zero
+    (``1.4826 * median |z|``: a shared offset, SGBM's pull inside the fruit near its outline,
+    counts as error), never below 1; a point agrees within ``gate_sigmas`` of its sigma times
+    that. Returns the (N,) bool mask and the factor (>= 1) that turns the stated sigmas into the
+    measured ones."""
+    z = np.abs(np.asarray(residuals, dtype=np.float64)) / np.asarray(sigma, dtype=np.float64)
+    if not len(z):
+        return np.zeros(0, bool), 1.0
+    factor = max(1.0, 1.4826 * float(np.median(z)))
+    return z <= gate_sigmas * factor, factor
 
 
 def depth_range_from_points(
