@@ -62,6 +62,7 @@ from pomona.pipelines.video import (
     run_video,
 )
 from pomona.synth.video import VideoSpec, write_video_dataset
+from pomona.video.dense import DenseConfig
 from pomona.video.scale import ScaleConfig
 from pomona.video.undistort import Undistort, undistorter
 
@@ -105,7 +106,7 @@ def paper_row(video: Path, res) -> tuple:
     """Apple3D's sizing on the road's keyframes and poses: SGBM dense points of the (true)
     masks fused over keyframe pairs, multi-sphere RANSAC on the fused cloud; scored like the
     road (the spheres carry no uncertainty, so no calibration figure)."""
-    from pomona.video.dense import DenseConfig, paper_ransac_spheres, points_per_fruit
+    from pomona.video.dense import paper_ransac_spheres, points_per_fruit
 
     rec, kf = res.reconstruction, res.keyframes
     # res.instances are on the undistorted keyframes already.
@@ -229,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         "--rows",
         default=None,
         help="only these rows, comma-separated keys: road, maskrcnn (needs --weights), truth, "
-        "selfcal, every4, and outline "
+        "selfcal, every4, dense (the road with --dense), and outline "
         "(the outline stage timed on the truth row's tracks, analytic Jacobian against forward "
         "differences; needs truth) (default all but outline; maskrcnn with --weights)",
     )
@@ -279,10 +280,11 @@ def main(argv: list[str] | None = None) -> int:
                     replace(base, masks_dir=str(video / "instances"), every_nth=4),
                     intr,
                 ),
+                "road, dense": (replace(base, dense=DenseConfig()), intr),
             }
             timing = args.rows is not None and "outline" in args.rows.split(",")
             if args.rows:
-                names = ("road", "maskrcnn", "truth", "selfcal", "every4")
+                names = ("road", "maskrcnn", "truth", "selfcal", "every4", "dense")
                 keys = dict(zip(names, rows, strict=True))
                 rows = {keys[k]: rows[keys[k]] for k in args.rows.split(",") if k != "outline"}
             elif args.weights is None:

@@ -266,3 +266,96 @@ def test_spheroid_doubt_widens_a_tall_fruits_std_after_the_cut(monkeypatch, aspe
         *args[:4], VideoConfig(spheroid_doubt=False, max_relative_std=0.05), *args[5:]
     )
     assert plain == pytest.approx(0.003)
+
+
+# --- dense points in the fruit fit: two exact spheres seen on an arc ---------------------------
+_FRUITS = ((np.array([-0.05, 0.0, 0.6]), 0.035), (np.array([0.055, 0.01, 0.62]), 0.03))
+
+
+def _sphere_views():
+    """Six 320x240 views on a 40-degree arc round two spheres (exact silhouettes), each view's
+    instances in fruit order, and per view the front-surface points of each fruit under its
+    mask (every 3rd pixel, world metres)."""
+    from pomona.camera import CameraIntrinsics
+    from pomona.segment2d import Instance
+    from pomona.video.associate import View
+
+    cam = CameraIntrinsics(320, 240, 400.0, 400.0, 159.5, 119.5)
+    u, v = np.meshgrid(np.arange(320.0), np.arange(240.0))
+    rays = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones_like(u)], -1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    views, surface = [], []
+    for a in np.radians(np.linspace(-20, 20, 6)):
+        r = np.array([[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]])
+        eye = np.array([0.0, 0.0, 0.61]) - 0.6 * r[2]  # looking at the pair from 0.6 m
+        pose = np.hstack([r, (-r @ eye)[:, None]])
+        insts, pts = [], []
+        for c, rad in _FRUITS:
+            cc = r @ c + pose[:, 3]
+            along = rays @ cc
+            miss2 = (cc @ cc) - along**2
+            m = miss2 < rad**2
+            insts.append(Instance.from_mask(m, 1.0))
+            t = along[m] - np.sqrt(rad**2 - miss2[m])  # the nearer intersection
+            xc = rays[m] * t[:, None]
+            pts.append(((xc - pose[:, 3]) @ r)[::3])
+        views.append(View(f"v{len(views)}", pose, cam, tuple(insts)))
+        surface.append(pts)
+    return views, surface
+
+
+def _cloud(views, surface, order, offset=0.0, sigma=1e-3, seed=0):
+    """A fused cloud of the fruits' points labelled ``(view, id)`` with the ids of the fruits
+    numbered in ``order`` (the masks the cloud was matched under), each point moved ``offset``
+    metres along its fruit's normal and by Gaussian noise of ``sigma``."""
+    from pomona.video.dense import FruitCloud
+
+    rng = np.random.default_rng(seed)
+    pts, labels = [], []
+    for vi, per_fruit in enumerate(surface):
+        for k, p in enumerate(per_fruit):
+            n = (p - _FRUITS[k][0]) / _FRUITS[k][1]
+            pts.append(p + n * (offset + sigma * rng.standard_normal((len(p), 1))))
+            labels.append(np.tile([vi, order.index(k) + 1], (len(p), 1)))
+    p = np.concatenate(pts)
+    return FruitCloud(p, np.full(len(p), sigma), np.concatenate(labels).astype(np.int32),
+                      np.full(len(p), 3, np.int32))  # fmt: skip
+
+
+def _sized(views, cloud):
+    from pomona.pipelines.video import measure_tracks
+    from pomona.video.associate import FruitTrack
+    from pomona.video.dense import DenseConfig
+
+    tracks = tuple(
+        FruitTrack(tuple((v, k) for v in range(len(views))), c, rad)
+        for k, (c, rad) in enumerate(_FRUITS)
+    )
+    cfg = VideoConfig(masks_dir="given", dense=DenseConfig(), fit_threads=1)
+    records, _, n_out = measure_tracks(views, tracks, cloud, cfg, metric=True)
+    return records, n_out
+
+
+def test_dense_points_follow_the_instances_as_cut_now():
+    """The cloud's instance ids name the masks it was matched under; the circle split and the
+    resplit renumber a view's instances afterwards. A fruit's points are the ones inside its
+    instances as they are now, so both fruits are sized to a millimetre (another fruit's points,
+    10 cm off, drove the fit to the size bound: the fruit was lost)."""
+    views, surface = _sphere_views()
+    records, n_out = _sized(views, _cloud(views, surface, order=[1, 0]))  # ids swapped since
+    assert n_out == 0 and len(records) == 2
+    for rec, (_, rad) in zip(records, _FRUITS, strict=True):
+        assert rec.method == "outline+points"
+        assert rec.diameter == pytest.approx(2 * rad, abs=1e-3)
+
+
+def test_dense_points_that_disagree_never_remove_or_resize_a_fruit():
+    """Points 12 mm inside each fruit (a neighbour's surface, SGBM's pull inside the outline):
+    the outlines establish the fruit and its size; such points neither drop it nor shrink it."""
+    views, surface = _sphere_views()
+    plain, _ = _sized(views, None)
+    records, n_out = _sized(views, _cloud(views, surface, order=[0, 1], offset=-0.012))
+    assert n_out == 0 and len(records) == 2
+    for rec, ref in zip(records, plain, strict=True):
+        assert rec.diameter == pytest.approx(ref.diameter, abs=0.5e-3)
+        assert rec.diameter_std <= ref.diameter_std + 1e-9
