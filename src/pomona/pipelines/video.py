@@ -17,6 +17,7 @@ each whose key is unchanged (:mod:`pomona.io.stage_cache`) and recomputes the re
 from __future__ import annotations
 
 import logging
+import math
 import os
 import time
 from collections.abc import Callable
@@ -125,7 +126,12 @@ class VideoConfig:
             (no intrinsics file, no EXIF), the SfM's starting camera; None: SfM self-calibrates.
         associate: joining each fruit's instances across keyframes.
         outline: each fruit's size from its outlines.
-        dense: masked dense matching whose points join the outline fit; None: outlines only.
+        dense: masked dense matching whose points refine the counted fruits' outline fits
+            where they agree with them (:func:`find_fruits`, :func:`_with_points`); None:
+            outlines only. It never changes which fruits are counted. On the validation
+            videos SGBM's points of a fruit lay 2-25 times their stated sigmas off its outline
+            surface, an offset shared by the fruit's points, so weighted by that they change
+            the sizes by hundredths of a millimetre (``benchmarks/RESULTS.md``).
         diameter_range_mm: fruits sized outside it are dropped (and counted), never clamped.
         min_views: keyframes a fruit must be seen in to be sized and counted (two views fix a
             sphere only loosely: on the benchmark most two-view tracks were fragments or
@@ -537,32 +543,38 @@ def _track_points(track: FruitTrack, cloud, views: list[View], least: int = 20):
 
 def _with_points(fit, d_std, obs, outline, pts, sig, dense: DenseConfig, t, views, edge_px):
     """The outline fit ``fit`` (stated diameter std ``d_std``, metres) refined with the fruit's
-    dense points that agree with its surface within their measured noise
-    (:func:`~pomona.video.dense.agreeing_points`, the sigmas scaled to it), or None to keep
-    ``fit``: too few agree, the fit with them fails, or moves the diameter by more than twice
-    ``d_std`` (then the points are a neighbour's, a leaf's, or SGBM's pull inside the outline,
-    not this fruit's surface). The points refine a fruit the outlines establish; they never
-    remove it. Returns the fit and its stated stds: the diameter's widened by the shift, never
-    above ``d_std`` (the fruit's outline std, on which its count was decided)."""
+    dense points that agree with its surface, weighted by their sigmas as measured there
+    (:func:`~pomona.video.dense.agreeing_points`), or None to keep ``fit``: too few agree, the
+    fit with them fails, or it moves the diameter further than the information the points add
+    allows (twice ``sqrt(d_std^2 - refined std^2)``, the spread of the difference of two nested
+    estimates that agree: then the points are a neighbour's, a leaf's, or SGBM's pull inside
+    the outline, not this fruit's surface). Returns the fit and its stated stds."""
     bias = outline.spheroid_bias if fit.model == "spheroid" else outline.sphere_bias
     semi = fit.radius / bias if fit.model == "spheroid" else fit.sphere_radius
     res = surface_residuals(pts, fit.center, semi, fit.aspect, fit.axis)
-    agree, factor = agreeing_points(res, sig, dense.gate_sigmas)
+    agree, measured = agreeing_points(res, sig, dense.gate_sigmas)
     if agree.sum() < dense.fruit_min_points:
         return None
     try:
-        refined = fit_outline_sphere(
-            obs, outline, points=pts[agree], point_sigma=sig[agree] * factor
-        )
+        refined = fit_outline_sphere(obs, outline, points=pts[agree], point_sigma=measured)
     except (InputError, FitError) as exc:
         log.debug("fruit with %d views: the fit with its points failed (%s)", len(t.members), exc)
         return None
-    shift = abs(refined.diameter - fit.diameter)
-    if shift > 2.0 * d_std:
-        return None
     r_std, c_std = _with_mask_edge(refined, t, views, edge_px)
-    # never stated more uncertain than the outline fit alone (the cut was made on that)
-    return refined, min(float(np.hypot(r_std, shift)), d_std), c_std
+    gained = math.sqrt(max(d_std**2 - r_std**2, 0.0))
+    if abs(refined.diameter - fit.diameter) > 2.0 * gained:
+        return None
+    return refined, r_std, c_std
+
+
+def dense_sizes(records, kept, views, tracks, cloud, cfg: VideoConfig, metric: bool, progress=None):
+    """The counted fruits (``records`` of ``kept``) sized again with their dense points
+    (:func:`_with_points`) where those agree; the others as given. Returns the records."""
+    sized = _fit_tracks(kept, views, tracks, cloud, cfg, _size_range(cfg, metric), None, progress)
+    return [
+        r if found is None or not found[0].n_points else _track_record(found, t, views, r.id)
+        for r, t, found in zip(records, kept, sized, strict=True)
+    ]
 
 
 def point_observations(rec: Reconstruction, files: list[str], views: list[View]) -> list:
@@ -822,6 +834,9 @@ def find_fruits(
     fruits so found are sized once more on the outlines snapped to the colour edges
     (:func:`snapped_sizes`; the cuts and the count are made on the masks' own outlines, whose
     sizes ``cfg.resplit`` and ``cfg.duplicate_frac`` were chosen on).
+    The dense ``cloud`` (or None) joins only that last sizing (or, without ``colors``, one of
+    its own: :func:`dense_sizes`): which tracks are fruits is the outlines' decision alone, so
+    the points refine the fruits counted without them and never remove one.
     Returns the views (as cut), all tracks, the records, their tracks and how many tracks were
     not sized."""
     cutting = cfg.resplit is not None and cfg.masks_dir is None
@@ -833,7 +848,7 @@ def find_fruits(
     for k in range(rounds + 1):
         obs = point_observations(world, files, views)
         tracks = associate(views, associate_config(cfg), world.points, obs)
-        records, kept, n_out = measure_tracks(views, tracks, cloud, cfg, metric, progress, fits)
+        records, kept, n_out = measure_tracks(views, tracks, None, cfg, metric, progress, fits)
         records, kept, n_dup = drop_duplicates(records, kept, cfg.duplicate_frac)
         if k == rounds or not records:
             break
@@ -848,6 +863,8 @@ def find_fruits(
             records, kept, views, tracks, cloud, cfg, metric, colors, progress
         )
         log.info("%d fruit(s) sized on the masks' own outlines (the snapped fit failed)", n_kept)
+    elif cloud is not None and records:
+        records = dense_sizes(records, kept, views, tracks, cloud, cfg, metric, progress)
     if n_dup:
         log.info("%d fruit(s) found twice (two tracks of one fruit) counted once", n_dup)
     return views, tracks, records, kept, n_out

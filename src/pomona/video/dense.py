@@ -923,21 +923,32 @@ def surface_residuals(
 
 def agreeing_points(
     residuals: np.ndarray, sigma: np.ndarray, gate_sigmas: float
-) -> tuple[np.ndarray, float]:
-    """Which of a fruit's dense points agree with the surface its outlines give, and by how much
-    their stated sigmas understate their error there.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which of a fruit's dense points agree with the surface its outlines give, and their
+    sigmas as measured there.
 
-    ``residuals`` (N,) metres from that surface (:func:`surface_residuals`), ``sigma`` (N,)
-    metres. The points' measured noise is the robust spread of ``residuals / sigma`` about zero
-    (``1.4826 * median |z|``: a shared offset, SGBM's pull inside the fruit near its outline,
-    counts as error), never below 1; a point agrees within ``gate_sigmas`` of its sigma times
-    that. Returns the (N,) bool mask and the factor (>= 1) that turns the stated sigmas into the
-    measured ones."""
-    z = np.abs(np.asarray(residuals, dtype=np.float64)) / np.asarray(sigma, dtype=np.float64)
-    if not len(z):
-        return np.zeros(0, bool), 1.0
-    factor = max(1.0, 1.4826 * float(np.median(z)))
-    return z <= gate_sigmas * factor, factor
+    ``residuals`` (N,) metres from that surface (:func:`surface_residuals`), ``sigma`` (N,) the
+    points' stated sigmas, metres. SGBM's points of one fruit share an offset (on the video
+    road's clips 2-25 times their stated sigmas, mostly inside the fruit near its outline),
+    which is no noise that averages out over the points and, radial, is the fruit's size itself.
+    So: the spread about zero of ``residuals / sigma`` (``1.4826 * median |z|``, never below
+    1) scales the sigmas and a point agrees within ``gate_sigmas`` of its sigma so scaled; the
+    agreeing points' measured sigma is their scatter about their median (the same statistic)
+    times the stated sigma, combined with the median itself times ``sqrt(n)``: the points
+    together know the surface no better than their shared offset. Returns the (N,) bool mask
+    and the (M,) sigmas of the M agreeing points, metres."""
+    r = np.asarray(residuals, dtype=np.float64)
+    s = np.asarray(sigma, dtype=np.float64)
+    if not len(r):
+        return np.zeros(0, bool), np.zeros(0)
+    factor = max(1.0, 1.4826 * float(np.median(np.abs(r) / s)))
+    agree = np.abs(r) <= gate_sigmas * factor * s
+    if not agree.any():
+        return agree, np.zeros(0)
+    ra, sa = r[agree], s[agree]
+    offset = float(np.median(ra))
+    scatter = max(1.0, 1.4826 * float(np.median(np.abs(ra - offset) / sa)))
+    return agree, np.hypot(np.sqrt(len(ra)) * offset, scatter * sa)
 
 
 def depth_range_from_points(
