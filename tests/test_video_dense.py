@@ -387,3 +387,35 @@ def test_tree_paper_ransac_baseline(tree):
     assert len(spheres) >= 4
     assert float(np.sqrt(np.mean(np.square(err)))) < 0.0085
     assert np.mean(err) < 0
+
+
+# --- a fruit's points against its outline surface ---------------------------------------------
+def test_surface_residuals_on_a_sphere_and_a_spheroid():
+    from pomona.video.dense import surface_residuals
+
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(200, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    c = np.array([0.1, -0.2, 1.0])
+    assert surface_residuals(c + 0.037 * d, c, 0.035) == pytest.approx(np.full(200, 0.002))
+    axis = np.array([0.0, 0.0, 1.0])  # an oblate spheroid, semi-axes 40 mm and 32 mm
+    on = c + d * np.array([0.04, 0.04, 0.032])
+    assert np.abs(surface_residuals(on, c, 0.04, 0.8, axis)).max() < 1e-12
+    out = surface_residuals(c + (on - c) * 1.05, c, 0.04, 0.8, axis)
+    assert np.all((out > 0.032 * 0.05 * 0.99) & (out < 0.04 * 0.05 * 1.01))
+
+
+def test_points_sharing_an_offset_know_the_surface_no_better_than_it():
+    """400 points 5 mm inside their fruit, scattered by their stated 1 mm, and 50 of another
+    fruit 60 mm off: the far ones are set aside, and the rest together weigh as one measurement
+    of about 5 mm (their stated sigmas would say 0.05 mm)."""
+    from pomona.video.dense import agreeing_points
+
+    rng = np.random.default_rng(1)
+    res = np.concatenate([-0.005 + 0.001 * rng.standard_normal(400), np.full(50, 0.06)])
+    agree, sigma = agreeing_points(res, np.full(450, 0.001), 3.0)
+    assert agree[:400].mean() > 0.99 and not agree[400:].any()
+    together = 1.0 / np.sqrt(np.sum(1.0 / sigma**2))
+    assert together == pytest.approx(0.005, rel=0.1)
+    agree, sigma = agreeing_points(0.001 * rng.standard_normal(400), np.full(400, 0.001), 3.0)
+    assert 1.0 / np.sqrt(np.sum(1.0 / sigma**2)) < 0.0002  # no shared offset: they average
