@@ -74,6 +74,12 @@ from pomona.video.scale import (
 )
 from pomona.video.sfm import Reconstruction, SfmConfig, load_reconstruction, reconstruct
 from pomona.video.undistort import undistorter
+from pomona.video.working import (
+    full_size_instances,
+    resize_image,
+    working_reconstruction,
+    working_size,
+)
 
 log = logging.getLogger(__name__)
 
@@ -196,6 +202,13 @@ class VideoConfig:
             fruits that leaves hid in every view, sized 16-26 mm short, had a tall spheroid
             (aspect 1.22-1.57) whose equator took the shortfall. Applied after the
             ``max_relative_std`` cut, so it changes no count. False: the fit's std alone.
+        working_short_px: with a segmenter, keyframes whose shorter side is longer are segmented,
+            their instances joined and their fruits sized at a working resolution of this
+            shorter side (:mod:`pomona.video.working`: every pixel setting of the masks, the
+            association, the cuts, the outline fit and the edge snap was chosen on 640x360
+            video, and the colour segmenter's masks grow their errors with the image); the SfM,
+            the markers and the ball use the full frames, and the instances come back at full
+            size. None: the full frames throughout (given instance maps always are).
         fit_threads: threads the fruits' outline fits run on (-1: one per CPU core this
             process may use); each fit is one fruit's alone, so the results do not depend on it.
         seed: seeds the segmenter's random parts.
@@ -232,6 +245,7 @@ class VideoConfig:
     resplit: ResplitConfig | None = field(default_factory=ResplitConfig)
     max_relative_std: float = 0.25
     spheroid_doubt: bool = True
+    working_short_px: int | None = 360
     fit_threads: int = -1
     seed: int = 0
 
@@ -335,6 +349,12 @@ def instances_from_map(path: Path, shape: tuple[int, int]) -> tuple[Instance, ..
     return tuple(Instance.from_mask(ids == v, 1.0) for v in np.unique(ids) if v != 0)
 
 
+def _working_short_px(cfg: VideoConfig) -> int | None:
+    """The working resolution's shorter side (None: full frames; given maps are never
+    resized)."""
+    return None if cfg.masks_dir is not None else cfg.working_short_px
+
+
 def _segmenter(cfg: VideoConfig):
     if cfg.segmenter == "maskrcnn":
         if cfg.weights is None:
@@ -356,6 +376,7 @@ def segment_keyframes(
         "min_score": cfg.min_score,
         "options": list(cfg.segmenter_options),
         "seed": cfg.seed,
+        "working_short_px": _working_short_px(cfg),
     }
     segmenter, found, reused = None, {}, 0
     for k, (name, fname, digest) in enumerate(zip(kf.names, kf.files, kf.digests, strict=True)):
@@ -380,6 +401,8 @@ def segment_keyframes(
             else:
                 segmenter = segmenter or _segmenter(cfg)
                 least = 0.0 if cfg.min_score is None else cfg.min_score
+                size = working_size(image.shape[1], image.shape[0], cfg.working_short_px)
+                image = resize_image(image, size)
                 insts = [i for i in segmenter.segment(image) if i.score >= least]
             found[name] = tuple(CropInstance.from_mask(i.mask, i.score, i.label) for i in insts)
             rows = [
@@ -870,6 +893,15 @@ def find_fruits(
     return views, tracks, records, kept, n_out
 
 
+def _full_size(views: list[View], full: CameraIntrinsics, size) -> dict:
+    """The views' instances by name, brought back to the full frames' size from the working
+    resolution (``size``; None: they are at full size)."""
+    if size is None:
+        return {v.name: v.instances for v in views}
+    shape = (full.height, full.width)
+    return {v.name: full_size_instances(v.instances, shape) for v in views}
+
+
 def without_sizes(cfg: VideoConfig) -> VideoConfig:
     """``cfg`` for a model without a metric scale: the fruit stages' size ranges (metres)
     opened, since a model unit is no known length."""
@@ -924,18 +956,20 @@ def run_video(
     scale = replace(
         scale, intrinsics_source=_INTRINSICS_SOURCE[guess.source], intrinsics_note=guess.note
     )
-    world = apply_scale(rec, scale)
-    instances = instances_without_ball(instances, rec, kf, scale)
+    size = working_size(rec.intrinsics.width, rec.intrinsics.height, _working_short_px(config))
+    rec_w = working_reconstruction(rec, size)
+    world, world_w = apply_scale(rec, scale), apply_scale(rec_w, scale)
+    instances = instances_without_ball(instances, rec_w, kf, scale)
     times["scale"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     metric = scale.world_from_model is not None
     if not metric:
         config = without_sizes(config)
-    und = undistorter(world)
-    views, files = keyframe_views(world, kf, instances, und)
+    und = undistorter(world_w)
+    views, files = keyframe_views(world_w, kf, instances, und)
     cloud, dviews = None, []
     if config.dense is not None:
-        cloud, dviews = dense_cloud(world, views, files, kf, und, config.dense)
+        cloud, dviews = dense_cloud(world_w, views, files, kf, und, config.dense)
     colors = None
     if snapping(config):
         # the dense views hold the undistorted keyframes already
@@ -944,7 +978,7 @@ def run_video(
         del images
     del dviews
     views, tracks, records, kept, n_out = find_fruits(
-        world, views, files, cloud, config, metric, progress, colors
+        world_w, views, files, cloud, config, metric, progress, colors
     )
     times["fruits"] = time.perf_counter() - t0
     single = sum(not t.multi_view for t in tracks)
@@ -955,7 +989,7 @@ def run_video(
         keyframes=kf,
         reconstruction=world,
         scale=scale,
-        instances={v.name: v.instances for v in views},
+        instances=_full_size(views, world.intrinsics, size),
         tracks=tuple(kept),
         times=times,
         reused=tuple(reused),

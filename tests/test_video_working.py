@@ -1,0 +1,86 @@
+"""The video road's working resolution: keyframes, camera and masks resized together."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from pomona.camera import CameraIntrinsics
+from pomona.errors import InputError
+from pomona.video.crops import CropInstance
+from pomona.video.sfm import Reconstruction
+from pomona.video.undistort import undistorter
+from pomona.video.working import (
+    full_size_instances,
+    resize_image,
+    working_reconstruction,
+    working_size,
+)
+
+
+def test_working_size_keeps_the_aspect_and_leaves_small_frames_alone():
+    assert working_size(1920, 1080, 360) == (640, 360)
+    assert working_size(1080, 1920, 360) == (360, 640)
+    assert working_size(4032, 3024, 360) == (480, 360)
+    assert working_size(640, 360, 360) is None
+    assert working_size(1920, 1080, None) is None
+    with pytest.raises(InputError, match="shorter side"):
+        working_size(1920, 1080, 8)
+
+
+@pytest.mark.parametrize("shape", [(1080, 1920), (540, 960), (1000, 1777)])
+def test_full_size_instances_are_a_resize_of_the_whole_frame(shape):
+    rng = np.random.default_rng(3)
+    for _ in range(6):
+        m = np.zeros((360, 640), np.uint8)
+        centre = (int(rng.integers(0, 640)), int(rng.integers(0, 360)))
+        cv2.circle(m, centre, int(rng.integers(3, 40)), 1, -1)
+        cv2.circle(m, (639, 359), 12, 1, -1)  # one against the image's corner
+        inst = CropInstance.from_mask(m > 0, 0.7, "apple")
+        (big,) = full_size_instances((inst,), shape)
+        ref = cv2.resize(m.astype(np.float32), shape[::-1], interpolation=cv2.INTER_LINEAR) >= 0.5
+        assert big.shape == shape and big.score == 0.7 and big.label == "apple"
+        assert np.array_equal(big.mask, ref)
+
+
+def _rec(width: int, height: int, dist=(0.0, 0.0, 0.0, 0.0, 0.0)) -> Reconstruction:
+    f = 0.77 * width
+    cam = CameraIntrinsics(width, height, f, f, width / 2 - 0.5, height / 2 - 0.5)
+    pose = np.hstack([np.eye(3), np.zeros((3, 1))])
+    pts = np.array([[0.1, -0.05, 1.5], [-0.2, 0.1, 2.0]])
+    rec = Reconstruction(
+        ("a",), ("a",), {"a": pose}, cam, "OPENCV", np.asarray(dist, float), pts,
+        np.zeros(2), np.zeros((2, 3), np.uint8), {}, {"a": np.arange(2)},
+    )  # fmt: skip
+    return Reconstruction(**{**rec.__dict__, "observations": {"a": rec.project("a", pts)}})
+
+
+def test_working_reconstruction_sees_its_points_where_the_resized_frame_shows_them():
+    full = _rec(1920, 1080, dist=(-0.08, 0.02, 0.0, 0.0, 0.0))
+    small = working_reconstruction(full, (640, 360))
+    uv_full = full.project("a", full.points)
+    uv_small = small.project("a", small.points)
+    assert np.allclose(uv_small, (uv_full + 0.5) / 3 - 0.5, atol=1e-9)
+    assert np.allclose(small.observations["a"], uv_small, atol=1e-9)
+    assert np.allclose(small.undistort(small.observations["a"]), full.undistort(uv_full))
+    assert working_reconstruction(full, None) is full
+
+
+def test_the_undistorter_of_the_working_camera_takes_full_frames():
+    full = _rec(1920, 1080, dist=(-0.08, 0.02, 0.0, 0.0, 0.0))
+    small = working_reconstruction(full, (640, 360))
+    img = np.zeros((1080, 1920, 3), np.uint8)
+    cv2.circle(img, (1500, 300), 60, (200, 30, 20), -1)
+    out = undistorter(small).image(img)
+    assert out.shape == (360, 640, 3)
+    # the same as undistorting the frame resized by hand
+    ref = undistorter(small).image(resize_image(img, (640, 360)))
+    assert np.array_equal(out, ref)
+    # the disc lies where the full camera's undistortion puts it, resized
+    big = resize_image(undistorter(full).image(img), (640, 360))
+    for a in (out, big):
+        assert (a[..., 0] > 100).sum() > 1000
+    c_out = np.argwhere(out[..., 0] > 100).mean(axis=0)
+    c_big = np.argwhere(big[..., 0] > 100).mean(axis=0)
+    assert np.allclose(c_out, c_big, atol=0.3)
