@@ -31,6 +31,7 @@ __all__ = [
     "UP_CAM",
     "SilhouetteConfig",
     "SilhouetteFit",
+    "center_doubt",
     "fit_silhouette",
     "sphere_from_cone",
 ]
@@ -151,6 +152,11 @@ class SilhouetteFit:
         full_area_px: pixels the whole silhouette would cover (from the fit).
         centred: whether the ellipse was fitted under a ``center_prior`` (its centre then holds
             that prior's information too).
+        center_doubt: with a ``center_prior``, how much the cone's radius (tangent units) hangs
+            on which of the two witnesses of its centre is right: the median distance of the
+            fitted outline points from the prior's centre less that from the outline's own
+            (``axis``; :func:`center_doubt`); 0 without a prior. A short arc's radius moves with its
+            centre one to one, a closed outline's hardly at all.
     """
 
     axis: np.ndarray
@@ -165,6 +171,7 @@ class SilhouetteFit:
     mask_area_px: int
     full_area_px: float
     centred: bool = False
+    center_doubt: float = 0.0
 
     @property
     def visible_fraction(self) -> float:
@@ -228,6 +235,11 @@ def fit_silhouette(
     tan_axes, axis, centred = _outline_axes(
         xy, use, (c, r, tan_r, bias), rot, axis, f_px, frac, center_prior, cfg
     )
+    doubt = 0.0
+    if center_prior is not None:
+        # The outline's centre as fitted (its ellipse's, or its circle's), in the centre view.
+        own = rot @ axis
+        doubt = center_doubt(xy[use], own[:2] / own[2], rot @ center_prior[0])
     center_px = np.array(intrinsics.project_point(axis))
     # Area of the whole silhouette in pixels (cone cross-section at z=1, scaled by f^2; the
     # off-axis stretch of the image over the centre view is ~1/cos^3 of the axis angle).
@@ -246,7 +258,21 @@ def fit_silhouette(
         mask_area_px=mask_area,
         full_area_px=float(full_area),
         centred=centred,
+        center_doubt=doubt,
     )
+
+
+def center_doubt(xy: np.ndarray, center: np.ndarray, prior_ray: np.ndarray) -> float:
+    """The change in a cone's radius (tangent units) between two witnesses of its centre: the
+    median distance of the outline points ``xy`` (M, 2, centre view) from the centre that the
+    (3,) ray ``prior_ray`` (centre-view frame, in front of the camera) gives, less their median
+    distance from ``center`` (2,), the outline's own centre. Signed: positive where the
+    prior's centre would make the fruit larger."""
+    c0 = np.asarray(prior_ray, float)[:2] / float(prior_ray[2])
+    pts = np.asarray(xy, float)
+    own = float(np.median(np.hypot(pts[:, 0] - center[0], pts[:, 1] - center[1])))
+    other = float(np.median(np.hypot(pts[:, 0] - c0[0], pts[:, 1] - c0[1])))
+    return other - own
 
 
 def _rim(xy, use, circle, f_px: float, frac: float, cfg: SilhouetteConfig):

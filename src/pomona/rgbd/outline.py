@@ -72,6 +72,9 @@ def outline_reading(
     f_px = 0.5 * (intrinsics.fx + intrinsics.fy)
     tan_se = math.hypot(sil.tan_radius_std * f_px, cfg.silhouette_floor)
     r_se = math.hypot(r * dist_se / dist, dist * tan_se / f_px)
+    # Where the outline's own centre and the sphere's disagree, either may be right: the radius
+    # is in doubt by what the choice makes to it (a short arc's radius follows its centre).
+    r_se = math.hypot(r_se, cfg.center_doubt * dist * abs(sil.center_doubt) / math.sqrt(1 + t_m**2))
     # Maximum cross-section: the outline's width across the stem axis, or its largest width
     # (an oblate fruit at any orientation shows its equator as its outline's major axis).
     t_w = sil.tan_axes[0]

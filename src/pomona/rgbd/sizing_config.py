@@ -91,6 +91,13 @@ class SizingConfig:
             uncertainty of every diameter (:func:`pomona.rgbd.population.state_mask_edge`). It changes what is stated, not what
             is measured. 1.5 px: chosen on two field-realism validation sets (masks off by 1-3
             px; benchmarks/DECISIONS.md); 0 for exact masks.
+        center_doubt: share of :attr:`pomona.rgbd.cone.SilhouetteFit.center_doubt` (what the
+            choice between the outline's own centre and its sphere's makes to the outline's
+            radius) that joins the outline's radius error, before the population step: 0.5,
+            either witness may be right (the field profile); 0: not stated. An outline of a
+            fruit mostly hidden whose short free arc is a leaf's edge, not its limb, fits a
+            small circle whose centre lies far from the fruit's sphere's; so stated, the frame's
+            sizes size it instead.
         disagreement: share of the gap between a fruit's final diameter and its 3D sphere's that
             joins its stated uncertainty (see :func:`pomona.rgbd.population.state_disagreement`).
         largest_width: the outline-based diameter is the outline's largest width (its
@@ -149,6 +156,7 @@ class SizingConfig:
     fusion_lateral_shape: float = 0.1
     mask_edge_px: float = 1.5
     disagreement: float = 0.5
+    center_doubt: float = 0.0
     largest_width: bool = False
     minor_weight: float = 0.0
     tall_doubt: bool = False
@@ -161,6 +169,8 @@ class SizingConfig:
     def __post_init__(self) -> None:
         if not 0 <= self.minor_weight <= 1:
             raise InputError(f"sizing: minor_weight must be in [0, 1], got {self.minor_weight}")
+        if not self.center_doubt >= 0:
+            raise InputError(f"sizing: center_doubt must be >= 0, got {self.center_doubt}")
 
     @cached_property
     def sphere(self) -> SphereModel:
@@ -184,6 +194,7 @@ FIELD_SIZING = {
     "mask_edge_px": 1.0,
     "flat_max_share": 0.4,
     "leaf_green_a": 8.0,
+    "center_doubt": 0.5,
 }
 FIELD_SILHOUETTE = {"snap_search_px": 4.0, "rim_tol_px": 1.5}
 
@@ -198,7 +209,9 @@ def field_sizing(base: SizingConfig | None = None) -> SizingConfig:
     sphere's radius on field depth trusted less (``sphere_radius_rmse``), and a mask edge left off the limb by less after the search
     (``mask_edge_px``, what is stated), and an outline whose depth is flat where a fruit of its
     size would bulge left out (``flat_max_share``: a leaf the segmenter took), and the mask's
-    leaf-green regions taken out of the outline as occluders (``leaf_green_a``). The defaults
+    leaf-green regions taken out of the outline as occluders (``leaf_green_a``), and the outline's
+    radius in doubt by what its centre's disagreement with the sphere's makes to it
+    (``center_doubt``: a mostly hidden fruit's short arc on a leaf's edge). The defaults
     keep to masks that follow the colour edge of fruit hanging stem up, as the ideal
     benchmark's segmenters give them: there the two-sided search and the largest width each
     cost (benchmarks/DECISIONS.md)."""
