@@ -84,3 +84,23 @@ def test_the_undistorter_of_the_working_camera_takes_full_frames():
     c_out = np.argwhere(out[..., 0] > 100).mean(axis=0)
     c_big = np.argwhere(big[..., 0] > 100).mean(axis=0)
     assert np.allclose(c_out, c_big, atol=0.3)
+
+
+@pytest.mark.parametrize(
+    "flag, short", [([], 360), (["--working-px", "0"], None), (["--working-px", "540"], 540)]
+)
+def test_the_working_resolution_flag(flag, short):
+    from pomona.cli.main import build_parser
+    from pomona.cli.video import config_from_args
+
+    args = build_parser().parse_args(["video", "clip.mp4", "--out", "o", *flag])
+    assert config_from_args(args).working_short_px == short
+
+
+def test_a_working_resolution_too_small_is_an_input_error():
+    from pomona.cli.main import build_parser
+    from pomona.cli.video import config_from_args
+
+    args = build_parser().parse_args(["video", "clip.mp4", "--out", "o", "--working-px", "8"])
+    with pytest.raises(InputError, match="--working-px"):
+        config_from_args(args)

@@ -85,6 +85,14 @@ def register(subparsers) -> None:
         "before the counted fruits are sized (auto: on for a segmenter, off for --masks)",
     )
     p.add_argument(
+        "--working-px",
+        type=int,
+        default=360,
+        metavar="N",
+        help="a segmenter's masks made, joined and sized on keyframes resized to this shorter "
+        "side when theirs is longer (the settings' 640x360; 0: the full frames)",
+    )
+    p.add_argument(
         "--matcher",
         choices=["auto", "sequential", "exhaustive"],
         default="auto",
@@ -115,6 +123,8 @@ def config_from_args(args: argparse.Namespace):
     if args.marker_size_mm is not None and not args.marker_size_mm > 0:
         raise InputError(f"--marker-size-mm must be positive, got {args.marker_size_mm}")
     side = None if args.marker_size_mm is None else args.marker_size_mm / 1000
+    if args.working_px < 0 or 0 < args.working_px < 16:
+        raise InputError(f"--working-px must be 0 (full frames) or >= 16, got {args.working_px}")
     if args.ball_mm is not None and not args.ball_mm > 0:
         raise InputError(f"--ball-mm must be positive, got {args.ball_mm}")
     ball = BallConfig(
@@ -132,6 +142,7 @@ def config_from_args(args: argparse.Namespace):
         dense=DenseConfig() if args.dense else None,
         snap_edges={"auto": None, "on": True, "off": False}[args.snap_edges],
         diameter_range_mm=tuple(args.diameter_range_mm),
+        working_short_px=args.working_px or None,
         seed=args.seed,
     )
 
