@@ -104,3 +104,43 @@ def test_a_working_resolution_too_small_is_an_input_error():
     args = build_parser().parse_args(["video", "clip.mp4", "--out", "o", "--working-px", "8"])
     with pytest.raises(InputError, match="--working-px"):
         config_from_args(args)
+
+
+def _scene(scale: int) -> np.ndarray:
+    """A leafy background with five apples (two touching), drawn at ``scale`` x 640x360."""
+    rng = np.random.default_rng(11)
+    img = np.zeros((360 * scale, 640 * scale, 3), np.uint8)
+    img[:] = (60, 110, 45)
+    for _ in range(120):
+        c = (int(rng.integers(0, 640)) * scale, int(rng.integers(0, 360)) * scale)
+        ax = (int(rng.integers(4, 12)) * scale, int(rng.integers(2, 5)) * scale)
+        g = int(rng.integers(70, 150))
+        cv2.ellipse(img, c, ax, float(rng.uniform(0, 180)), 0, 360, (40, g, 35), -1, cv2.LINE_AA)
+    for x, y, r in [(120, 90, 14), (300, 200, 11), (331, 200, 12), (500, 80, 16), (560, 300, 10)]:
+        cv2.circle(img, (x * scale, y * scale), r * scale, (190, 30, 35), -1, cv2.LINE_AA)
+    return img
+
+
+def test_a_frame_filmed_larger_gives_the_instances_of_its_working_size(tmp_path):
+    from pomona.io.rgbd import write_color_png
+    from pomona.io.stage_cache import file_digest
+    from pomona.pipelines.video import VideoConfig, segment_keyframes
+    from pomona.video.result import Keyframes
+
+    found = {}
+    for scale in (1, 3):
+        write_color_png(tmp_path / f"f{scale}.png", _scene(scale))
+    for scale, short in ((1, 360), (3, 360), (3, None)):
+        kf = Keyframes(("f",), (0,), tmp_path, (f"f{scale}.png",), 1, {},
+                       (file_digest(tmp_path / f"f{scale}.png"),))  # fmt: skip
+        cfg = VideoConfig(working_short_px=short)
+        insts, _ = segment_keyframes(kf, cfg, tmp_path / f"out{scale}{short}")
+        found[scale, short] = sorted(insts["f"], key=lambda i: tuple(i.origin))
+    small, large, full = found[1, 360], found[3, 360], found[3, None]
+    assert len(small) == len(large) >= 4
+    for a, b in zip(small, large, strict=True):
+        assert b.shape == (360, 640)
+        inter = np.count_nonzero(a.mask & b.mask)
+        assert inter / np.count_nonzero(a.mask | b.mask) > 0.9
+    # without the working resolution the masks are the full frame's
+    assert all(i.shape == (1080, 1920) for i in full)
