@@ -74,8 +74,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--dense",
         action="store_true",
-        help="also match the fruit masks densely (OpenCV SGBM) and fit the spheres to the points "
-        "as well as the outlines (slower)",
+        help="also match the fruit masks densely (OpenCV SGBM); the points refine the counted "
+        "fruits' sizes where they agree with the outlines (slower; the count is the same)",
     )
     p.add_argument(
         "--snap-edges",
