@@ -26,6 +26,7 @@ __all__ = [
     "state_disagreement",
     "state_mask_edge",
     "state_tall_doubt",
+    "well_measured",
 ]
 
 
@@ -40,6 +41,22 @@ def size_distribution(d: np.ndarray, cfg: SizingConfig) -> tuple[float, float]:
     return med, max(sd, cfg.population_min_sd)
 
 
+def well_measured(estimates: list[FruitEstimate], cfg: SizingConfig) -> list[float]:
+    """The diameters (metres) of the well measured ``estimates``, which make the frame's size
+    distribution: those measured better than ``cfg.population_good``; where fewer than
+    ``cfg.population_min`` are, the ``population_min`` best of those measured better than
+    ``cfg.population_fallback`` (where that is set), so that a frame short of one fruit under
+    the bound still has the prior."""
+    good = [e.diameter for e in estimates if e.diameter_std < cfg.population_good]
+    if len(good) >= cfg.population_min or cfg.population_fallback <= 0:
+        return good
+    best = sorted(
+        (e for e in estimates if e.diameter_std < cfg.population_fallback),
+        key=lambda e: e.diameter_std,
+    )
+    return [e.diameter for e in best[: cfg.population_min]]
+
+
 def shrink_to_population(
     estimates: list[FruitEstimate],
     config: SizingConfig | None = None,
@@ -49,7 +66,8 @@ def shrink_to_population(
 
     Fruits of one tree vary in size by about 10 % (coefficient of variation); a fruit seen as a
     sliver behind leaves is sized by its few points to within a centimetre at best. Where at least
-    ``population_min`` fruits are measured to better than ``population_good``, their median and
+    ``population_min`` fruits are measured to better than ``population_good`` (or
+    ``population_fallback``: :func:`well_measured`), their median and
     spread (:func:`size_distribution`, at least 4 mm) make a Gaussian prior on the diameter, and
     every estimate is replaced by its product with it (the precision-weighted mean; an estimate
     better than the spread that would move by under a quarter of its own standard error is kept as
@@ -61,7 +79,7 @@ def shrink_to_population(
     Returns the estimates in the same order.
     """
     cfg = config or SizingConfig()
-    good = [e.diameter for e in estimates if e.diameter_std < cfg.population_good]
+    good = well_measured(estimates, cfg)
     if not cfg.population_prior or len(good) < cfg.population_min:
         return list(estimates)
     mu, sd = size_distribution(np.asarray(good, float), cfg)

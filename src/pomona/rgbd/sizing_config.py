@@ -49,6 +49,9 @@ class SizingConfig:
             the same frame (see :func:`pomona.rgbd.population.shrink_to_population`).
         population_min: fewest well measured fruits (diameter std under ``population_good``,
             metres) for that.
+        population_fallback: where fewer than ``population_min`` fruits are measured better
+            than ``population_good``, the ``population_min`` best measured of those under this
+            (metres) make the distribution (0: none; then the frame has no population step).
         population_trim, population_min_sd: the spread of a frame's well measured diameters is
             their standard deviation, those beyond ``population_trim`` robust sigmas left out (a
             gross error, such as two fruits read as one), at least ``population_min_sd``; not
@@ -139,6 +142,7 @@ class SizingConfig:
     population_prior: bool = True
     population_min: int = 4
     population_good: float = 0.003
+    population_fallback: float = 0.0
     population_trim: float = 4.0
     population_min_sd: float = 0.004
     silhouette_floor: float = 0.3
@@ -195,6 +199,8 @@ FIELD_SIZING = {
     "flat_max_share": 0.4,
     "leaf_green_a": 8.0,
     "center_doubt": 0.5,
+    "population_good": 0.0025,
+    "population_fallback": 0.003,
 }
 FIELD_SILHOUETTE = {"snap_search_px": 4.0, "rim_tol_px": 1.5}
 
@@ -211,7 +217,9 @@ def field_sizing(base: SizingConfig | None = None) -> SizingConfig:
     size would bulge left out (``flat_max_share``: a leaf the segmenter took), and the mask's
     leaf-green regions taken out of the outline as occluders (``leaf_green_a``), and the outline's
     radius in doubt by what its centre's disagreement with the sphere's makes to it
-    (``center_doubt``: a mostly hidden fruit's short arc on a leaf's edge). The defaults
+    (``center_doubt``: a mostly hidden fruit's short arc on a leaf's edge), and the frame's size
+    distribution made of its fruits measured to 2.5 mm (``population_good``; the 3 mm best ones
+    where too few are, ``population_fallback``). The defaults
     keep to masks that follow the colour edge of fruit hanging stem up, as the ideal
     benchmark's segmenters give them: there the two-sided search and the largest width each
     cost (benchmarks/DECISIONS.md)."""
