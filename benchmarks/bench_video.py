@@ -1,7 +1,8 @@
 """The video road on generated phone videos: counts, sizes, scale, calibration, time per stage.
 
 Run: ``.venv/bin/python benchmarks/bench_video.py [--set validation|heldout|both] [--seconds 6]
-[--resolution 640x360] [--work DIR] [--runs DIR] [--skip-baseline] [--weights MODEL [--min-score S]]``
+[--seeds S ...] [--resolution 640x360] [--work DIR] [--runs DIR] [--skip-baseline]
+[--weights MODEL [--min-score S]]``
 
 Videos: ``pomona synth video`` walks (30 fps, a 90-degree arc at 1.5 m with hand wobble, roll,
 shake and motion-blurred frames; ArUco boards of 100 mm markers in front of the canopy; touching
@@ -225,6 +226,14 @@ def main(argv: list[str] | None = None) -> int:
         help="folder of the rows' run outputs, reused by later runs whose inputs and settings are "
         "unchanged (default WORK/runs); one benchmark at a time may use it",
     )
+    ap.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        help="run these seeds as the chosen --set instead of its own list (more validation "
+        "videos: seeds 3, 4, ...; 101, 102 stay held out)",
+    )
     ap.add_argument("--skip-baseline", action="store_true")
     ap.add_argument(
         "--rows",
@@ -246,6 +255,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.rows and "maskrcnn" in args.rows.split(",") and args.weights is None:
         ap.error("the maskrcnn row needs --weights MODEL (benchmarks/train_video.py makes one)")
+    if args.seeds is not None:
+        if args.set == "both":
+            ap.error("--seeds needs --set validation or --set heldout")
+        seeds = tuple(args.seeds)
+        if args.set == "validation" and set(seeds) & set(SETS["heldout"]):
+            ap.error(f"seeds {SETS['heldout']} are held out: not for --set validation")
+    else:
+        seeds = None
     w, h = (int(v) for v in args.resolution.lower().split("x"))
     work = Path(args.work)
     runs = Path(args.runs) if args.runs else work / "runs"
@@ -259,7 +276,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"video road benchmark: {args.seconds:g} s at 30 fps, {w}x{h}; work {work}")
     for name in sets:
         pooled: dict[str, list] = {}
-        for seed in SETS[name]:
+        set_seeds = seeds if seeds is not None else SETS[name]
+        for seed in set_seeds:
             video = make_video(work, seed, args.seconds, (w, h))
             intr = video / "intrinsics.json"
             base = VideoConfig(scale=ScaleConfig(marker_side_m=0.1))
@@ -316,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"[{name} seed {seed}] {'paper RANSAC, true masks':30s} {_fmt(m, wall)} | "
                     f"{n_pts} fused points"
                 )
-        print(f"\n{name} set, pooled over seeds {SETS[name]}:")
+        print(f"\n{name} set, pooled over seeds {set_seeds}:")
         for row, ms in pooled.items():
             print(f"  {row:30s} {_pooled(ms)}")
         print()
