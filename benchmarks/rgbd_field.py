@@ -338,6 +338,10 @@ def print_level(name: str, rows, fruits) -> None:
 
 
 def print_by_visible(name: str, rows) -> None:
+    """Each visible-fraction bin's MAE (bias) per method; the constant is the whole level's
+    mean true diameter (the table's constant), not the bin's."""
+    ok = [r for r in rows if all(np.isfinite(r[m]) for m in ("pomona", "box", "ransac"))]
+    set_mean = constant_diameter(np.array([r["true"] for r in ok])) if ok else np.nan
     for lo, hi, label in VF_BINS:
         t = table([r for r in rows if lo <= r["vf"] < hi])
         if not t:
@@ -345,8 +349,10 @@ def print_by_visible(name: str, rows) -> None:
         cells = " | ".join(
             f"{t[m].mae_mm:5.2f} ({t[m].bias_mm:+5.2f})" for m in ("pomona", "box", "ransac")
         )
+        err = [set_mean - r["true"] for r in ok if lo <= r["vf"] < hi]
+        const = f"{1000 * np.mean(np.abs(err)):5.2f} ({1000 * np.mean(err):+5.2f})"
         zr = t["pomona"].z_rms
-        print(f"| {name:<6} | {label:<8} | {t['pomona'].n:4d} | {cells} | {zr:5.2f} |")
+        print(f"| {name:<6} | {label:<8} | {t['pomona'].n:4d} | {cells} | {const} | {zr:5.2f} |")
 
 
 def print_segmenter(frames: list, sizing: str, track_options: TrackOptions | None = None) -> None:
@@ -395,8 +401,10 @@ def main_field(
         print_level(name, rows, fruits)
     print()
     print("By visible fraction, each frame alone: MAE (bias), mm")
-    print("| level | visible | n | pomona | box x depth | RANSAC sphere | pomona z RMS |")
-    print("|---|---|---|---|---|---|---|")
+    print(
+        "| level | visible | n | pomona | box x depth | RANSAC sphere | constant | pomona z RMS |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for name, (rows, _f) in levels.items():
         print_by_visible(name, rows)
     print_segmenter(seg_frames, sizing, track)
