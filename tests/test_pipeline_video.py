@@ -183,7 +183,9 @@ def test_a_fruit_found_twice_is_counted_once():
         VideoConfig(duplicate_frac=1.5)
 
 
-def test_the_snap_only_resizes_fruits_within_its_reach(monkeypatch):
+def _snap_three(monkeypatch, cfg):
+    """snapped_sizes on three 80 mm fruits (std 4 mm) whose snapped fits failed, came out 4 mm
+    larger (within the snap's reach) and 20 mm smaller (beyond it: another solution)."""
     from types import SimpleNamespace
 
     import pomona.pipelines.video as pv
@@ -215,14 +217,63 @@ def test_the_snap_only_resizes_fruits_within_its_reach(monkeypatch):
         )
         return sphere, 0.003, np.full(3, 0.001)
 
-    # failed, 4 mm larger (within reach), 20 mm smaller (beyond: another solution)
     monkeypatch.setattr(pv, "_fit_tracks", lambda *a, **k: [None, fit(0.084), fit(0.06)])
-    out, n_kept = pv.snapped_sizes(
-        records, tracks, [view], tuple(tracks), None, VideoConfig(), True, {}
-    )
+    return pv.snapped_sizes(records, tracks, [view], tuple(tracks), None, cfg, True, {})
+
+
+def test_the_snap_only_resizes_fruits_within_its_reach(monkeypatch):
+    out, n_kept = _snap_three(monkeypatch, VideoConfig())
     assert n_kept == 2 and [r.id for r in out] == [1, 2, 3]
     assert [r.diameter for r in out] == pytest.approx([0.08, 0.084, 0.08])
     assert out[1].diameter_std == pytest.approx(0.003) and out[2].diameter_std == 0.004
+
+
+def _records_mm(diameters_mm, std=0.004):
+    from pomona.records import make_record
+
+    kw = dict(center_std=np.full(3, 0.002), method="outline", score=0.9, reference="world")
+    return [
+        make_record(
+            center=np.array([0.1 * k, 0.0, 1.5]),
+            diameter=d / 1000,
+            diameter_std=std,
+            id=k + 1,
+            **kw,
+        )
+        for k, d in enumerate(diameters_mm)
+    ]
+
+
+def test_a_size_far_from_the_runs_others_states_a_wider_std():
+    """A diameter beyond one spread (1.4826 MAD) of the run's median takes the excess in
+    quadrature; sizes, count and order stay; too few fruits or None: unchanged."""
+    from pomona.pipelines.video import size_outlier_doubt
+    from pomona.records import size_confidence
+
+    mm = [70, 72, 74, 75, 76, 78, 80, 81, 110, 50]
+    out = size_outlier_doubt(_records_mm(mm), VideoConfig())
+    mid = np.median(mm)  # 75.5 mm
+    spread = 1.4826 * np.median(np.abs(np.array(mm) - mid))
+    assert 5.5 < spread < 6.5  # 5.9 mm
+    excess = np.maximum(np.abs(np.array(mm) - mid) - spread, 0) / 1000
+    assert [r.diameter for r in out] == pytest.approx([d / 1000 for d in mm])
+    assert [r.id for r in out] == list(range(1, 11))
+    assert [r.diameter_std for r in out] == pytest.approx(np.hypot(0.004, excess))
+    assert out[8].diameter_std > 0.025 and out[9].diameter_std > 0.015  # 110 and 50 mm
+    assert out[4].diameter_std == 0.004  # 76 mm: within one spread
+    assert out[8].confidence == pytest.approx(size_confidence(out[8].diameter_std, 0.11))
+    few = _records_mm([*mm[:5], 110])
+    assert size_outlier_doubt(few, VideoConfig()) is few
+    plain = _records_mm(mm)
+    assert size_outlier_doubt(plain, VideoConfig(outlier_spreads=None)) is plain
+    with pytest.raises(InputError, match="outlier_spreads"):
+        VideoConfig(outlier_spreads=-1.0)
+
+
+def test_the_snaps_sizing_widens_the_outliers_stds(monkeypatch):
+    # three fruits: 80, 84 (snapped), 80 mm; median 80, spread 0: the 84 mm one takes 4 mm
+    out, _ = _snap_three(monkeypatch, VideoConfig(outlier_min_fruits=3))
+    assert [r.diameter_std for r in out] == pytest.approx([0.004, np.hypot(0.003, 0.004), 0.004])
 
 
 def test_association_settings_follow_the_masks():

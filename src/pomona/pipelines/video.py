@@ -33,7 +33,7 @@ from pomona.errors import FitError, InputError
 from pomona.io.coco import decode_rle, encode_rle
 from pomona.io.rgbd import write_color_png
 from pomona.io.stage_cache import file_digest, key_digest, load_stage, store_stage
-from pomona.records import FruitRecord, make_record
+from pomona.records import FruitRecord, make_record, size_confidence
 from pomona.segment2d import Instance, make_segmenter
 from pomona.video.associate import (
     AssociateConfig,
@@ -202,6 +202,19 @@ class VideoConfig:
             fruits that leaves hid in every view, sized 16-26 mm short, had a tall spheroid
             (aspect 1.22-1.57) whose equator took the shortfall. Applied after the
             ``max_relative_std`` cut, so it changes no count. False: the fit's std alone.
+        outlier_spreads: in the counted fruits' last sizing on outlines snapped to the colour
+            edges (:func:`snapped_sizes`: a segmenter's masks; given instance maps are not
+            snapped), a fruit whose diameter lies more than this many spreads from the median
+            of the run's counted diameters (spread: 1.4826 x their median absolute deviation)
+            has its stated diameter std widened, in quadrature, by the excess: the fruits 10-45
+            mm off (leaf edges taken for limb, a neighbour's bleed, a track of few cut masks)
+            land in the tails of the tree's sizes, and their outlines do not show it. After
+            the counting cuts, so no count and no size moves; with fewer than
+            ``outlier_min_fruits`` counted fruits it is not applied. 1.0 (validation seeds
+            1-4, ``benchmarks/DECISIONS.md``): the colour road's error / std RMS 0.76 -> 0.70,
+            96 -> 96 % within 2 std on seeds 1, 2; 1.21 -> 0.90, 91 -> 98 % on seeds 3, 4.
+            None: off.
+        outlier_min_fruits: fewest counted fruits for ``outlier_spreads`` to apply.
         working_short_px: with a segmenter, keyframes whose shorter side is longer are segmented,
             their instances joined and their fruits sized at a working resolution of this
             shorter side (:mod:`pomona.video.working`: every pixel setting of the masks, the
@@ -245,6 +258,8 @@ class VideoConfig:
     resplit: ResplitConfig | None = field(default_factory=ResplitConfig)
     max_relative_std: float = 0.25
     spheroid_doubt: bool = True
+    outlier_spreads: float | None = 1.0
+    outlier_min_fruits: int = 8
     working_short_px: int | None = 360
     fit_threads: int = -1
     seed: int = 0
@@ -255,6 +270,8 @@ class VideoConfig:
             raise InputError(f"diameter range must be 0 < min < max mm, got {lo}-{hi}")
         if self.min_views < 2 or not self.max_relative_std > 0:
             raise InputError("min_views must be >= 2 and max_relative_std > 0")
+        if self.outlier_spreads is not None and not self.outlier_spreads >= 0:
+            raise InputError(f"outlier_spreads must be >= 0 or None, got {self.outlier_spreads}")
         if not 0 <= self.duplicate_frac < 1:
             raise InputError(f"duplicate_frac must be in [0, 1), got {self.duplicate_frac}")
         if self.fit_threads == 0 or self.fit_threads < -1:
@@ -810,8 +827,9 @@ def snapped_sizes(
     than the snap's own reach (``outline.edges.search_px`` at the fruit's median depth): the
     snap moves no outline point farther, so such a fit is another solution of the outline fit
     (another share of the outline taken as limb or as a merged neighbour), not the edge's
-    correction. Returns the records, numbered as given, and how many kept their unsnapped
-    size."""
+    correction. Then the sizes far out in the run's own (:func:`size_outlier_doubt`,
+    ``cfg.outlier_spreads``) have their stds widened. Returns the records, numbered as given,
+    and how many kept their unsnapped size."""
     sized = _fit_tracks(
         kept, views, tracks, cloud, cfg, _size_range(cfg, metric), None, progress, colors
     )
@@ -824,7 +842,28 @@ def snapped_sizes(
             n_kept += 1
         else:
             out.append(_track_record(found, t, views, r.id))
-    return out, n_kept
+    return size_outlier_doubt(out, cfg), n_kept
+
+
+def size_outlier_doubt(records: list[FruitRecord], cfg: VideoConfig) -> list[FruitRecord]:
+    """The records with the stds of sizes far from the others' widened: a diameter more than
+    ``cfg.outlier_spreads`` spreads (1.4826 x the median absolute deviation of the records'
+    diameters) from their median takes the excess in quadrature. Unchanged with fewer than
+    ``cfg.outlier_min_fruits`` records or ``cfg.outlier_spreads`` None."""
+    if cfg.outlier_spreads is None or len(records) < cfg.outlier_min_fruits:
+        return records
+    d = np.array([r.diameter for r in records])
+    mid = np.median(d)
+    spread = 1.4826 * np.median(np.abs(d - mid))
+    excess = np.maximum(np.abs(d - mid) - cfg.outlier_spreads * spread, 0.0)
+    return [_with_doubt(r, e) if e > 0 else r for r, e in zip(records, excess, strict=True)]
+
+
+def _with_doubt(r: FruitRecord, doubt: float) -> FruitRecord:
+    """``r`` with ``doubt`` (metres) added to its diameter std in quadrature (and the size
+    confidence that follows from it)."""
+    std = float(np.hypot(r.diameter_std, doubt))
+    return replace(r, diameter_std=std, confidence=size_confidence(std, r.diameter))
 
 
 def drop_duplicates(
