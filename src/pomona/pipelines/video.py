@@ -212,7 +212,8 @@ class VideoConfig:
             the counting cuts, so no count and no size moves; with fewer than
             ``outlier_min_fruits`` counted fruits it is not applied. 1.0 (validation seeds
             1-4, ``benchmarks/DECISIONS.md``): the colour road's error / std RMS 0.76 -> 0.70,
-            96 -> 96 % within 2 std on seeds 1, 2; 1.21 -> 0.90, 91 -> 98 % on seeds 3, 4.
+            96 -> 96 % within 2 std on seeds 1, 2; 1.21 -> 0.89, 91 -> 98 % on seeds 3, 4 (held
+            out 101, 102, run once to report: 1.71 -> 1.09, 87 -> 94 %).
             None: off.
         outlier_min_fruits: fewest counted fruits for ``outlier_spreads`` to apply.
         working_short_px: with a segmenter, keyframes whose shorter side is longer are segmented,
