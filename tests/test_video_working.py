@@ -87,7 +87,7 @@ def test_the_undistorter_of_the_working_camera_takes_full_frames():
 
 
 @pytest.mark.parametrize(
-    "flag, short", [([], 360), (["--working-px", "0"], None), (["--working-px", "540"], 540)]
+    "flag, short", [([], None), (["--working-px", "0"], None), (["--working-px", "360"], 360)]
 )
 def test_the_working_resolution_flag(flag, short):
     from pomona.cli.main import build_parser

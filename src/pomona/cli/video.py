@@ -87,10 +87,11 @@ def register(subparsers) -> None:
     p.add_argument(
         "--working-px",
         type=int,
-        default=360,
+        default=0,
         metavar="N",
         help="a segmenter's masks made, joined and sized on keyframes resized to this shorter "
-        "side when theirs is longer (the settings' 640x360; 0: the full frames)",
+        "side when theirs is longer (360: the 640x360 the settings were chosen at; "
+        "default 0: the full frames)",
     )
     p.add_argument(
         "--matcher",

@@ -222,7 +222,12 @@ class VideoConfig:
             association, the cuts, the outline fit and the edge snap was chosen on 640x360
             video, and the colour segmenter's masks grow their errors with the image); the SfM,
             the markers and the ball use the full frames, and the instances come back at full
-            size. None: the full frames throughout (given instance maps always are).
+            size. None (the default): the full frames throughout (given instance maps always
+            are). On a 1920x1080 validation walk (``benchmarks/DECISIONS.md``) 360 cut the
+            merged pairs that full frames left whole with 18 keyframes (diameter RMSE 17.6 to
+            7.2 mm), but lost the full frames' sizing of well-seen fruits and, with 120
+            keyframes, counted and sized worse (precision 0.78 to 0.71, RMSE 10.4 to 14.6 mm);
+            its fruit stage ran 2-3x faster.
         fit_threads: threads the fruits' outline fits run on (-1: one per CPU core this
             process may use); each fit is one fruit's alone, so the results do not depend on it.
         seed: seeds the segmenter's random parts.
@@ -261,7 +266,7 @@ class VideoConfig:
     spheroid_doubt: bool = True
     outlier_spreads: float | None = 1.0
     outlier_min_fruits: int = 8
-    working_short_px: int | None = 360
+    working_short_px: int | None = None
     fit_threads: int = -1
     seed: int = 0
 

@@ -11,6 +11,8 @@ shorter side is :func:`working_size`'s ``short_side_px`` and the camera with the
 ``(u + 0.5) * s - 0.5``): the masks, the association and the outline fits then see the images their
 settings were chosen on. The SfM, the markers and the reference ball use the full frames; the
 instances are brought back to the full size (:func:`full_size_instances`) for what the user sees.
+An option of the road (:attr:`pomona.pipelines.video.VideoConfig.working_short_px`, off by
+default: it trades the full frames' sizing precision for the settings' scale).
 """
 
 from __future__ import annotations
