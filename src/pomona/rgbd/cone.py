@@ -235,11 +235,7 @@ def fit_silhouette(
     tan_axes, axis, centred = _outline_axes(
         xy, use, (c, r, tan_r, bias), rot, axis, f_px, frac, center_prior, cfg
     )
-    doubt = 0.0
-    if center_prior is not None:
-        # The outline's centre as fitted (its ellipse's, or its circle's), in the centre view.
-        own = rot @ axis
-        doubt = center_doubt(xy[use], own[:2] / own[2], rot @ center_prior[0])
+    doubt = _prior_doubt(xy[use], rot, axis, center_prior)
     center_px = np.array(intrinsics.project_point(axis))
     # Area of the whole silhouette in pixels (cone cross-section at z=1, scaled by f^2; the
     # off-axis stretch of the image over the centre view is ~1/cos^3 of the axis angle).
@@ -273,6 +269,16 @@ def center_doubt(xy: np.ndarray, center: np.ndarray, prior_ray: np.ndarray) -> f
     own = float(np.median(np.hypot(pts[:, 0] - center[0], pts[:, 1] - center[1])))
     other = float(np.median(np.hypot(pts[:, 0] - c0[0], pts[:, 1] - c0[1])))
     return other - own
+
+
+def _prior_doubt(xy: np.ndarray, rot: np.ndarray, axis: np.ndarray, center_prior) -> float:
+    """:func:`center_doubt` of the fitted outline points ``xy`` (M, 2, the centre view of
+    ``rot`` (3, 3)) between the outline's centre as fitted (``axis`` (3,): its ellipse's, or its
+    circle's) and the centre prior's ray; 0 without a prior."""
+    if center_prior is None:
+        return 0.0
+    own = rot @ axis
+    return center_doubt(xy, own[:2] / own[2], rot @ center_prior[0])
 
 
 def _rim(xy, use, circle, f_px: float, frac: float, cfg: SilhouetteConfig):
