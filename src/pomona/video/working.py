@@ -57,7 +57,8 @@ def resize_image(image: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
 def working_reconstruction(rec: Reconstruction, size: tuple[int, int] | None) -> Reconstruction:
     """``rec`` with its camera (and its images' observation pixels) for keyframes resized to
     ``size`` ``(width, height)``: the same poses, points and distortion (the distortion acts on
-    normalised coordinates); ``rec`` itself when ``size`` is None."""
+    normalised coordinates); ``point_error`` stays in the full frames' pixels. ``rec`` itself
+    when ``size`` is None."""
     if size is None:
         return rec
     c = rec.intrinsics
