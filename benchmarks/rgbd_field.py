@@ -273,9 +273,14 @@ LABELS = {"pomona": "pomona", "constant": "constant (set mean)", "box": "box x m
           "ransac": "RANSAC sphere (paper)"}  # fmt: skip
 
 
+def _sized_by_all(rows: list[dict]) -> list[dict]:
+    """The rows that pomona, box x depth and the RANSAC sphere each sized."""
+    return [r for r in rows if all(np.isfinite(r[m]) for m in ("pomona", "box", "ransac"))]
+
+
 def table(rows: list[dict]) -> dict[str, object]:
     """Metrics per method over the rows every method sized (constant: the rows' mean truth)."""
-    ok = [r for r in rows if all(np.isfinite(r[m]) for m in ("pomona", "box", "ransac"))]
+    ok = _sized_by_all(rows)
     if not ok:
         return {}
     true = np.array([r["true"] for r in ok])
@@ -340,7 +345,7 @@ def print_level(name: str, rows, fruits) -> None:
 def print_by_visible(name: str, rows) -> None:
     """Each visible-fraction bin's MAE (bias) per method; the constant is the whole level's
     mean true diameter (the table's constant), not the bin's."""
-    ok = [r for r in rows if all(np.isfinite(r[m]) for m in ("pomona", "box", "ransac"))]
+    ok = _sized_by_all(rows)
     set_mean = constant_diameter(np.array([r["true"] for r in ok])) if ok else np.nan
     for lo, hi, label in VF_BINS:
         t = table([r for r in rows if lo <= r["vf"] < hi])
