@@ -91,7 +91,7 @@ def register(subparsers) -> None:
         metavar="N",
         help="a segmenter's masks made, joined and sized on keyframes resized to this shorter "
         "side when theirs is longer (360: the 640x360 the settings were chosen at; "
-        "default 0: the full frames)",
+        "default 0: the full frames; --masks maps are always used at full size)",
     )
     p.add_argument(
         "--matcher",
