@@ -48,7 +48,7 @@ class SizingConfig:
         population_prior: size poorly measured fruits with the help of the well measured ones of
             the same frame (see :func:`pomona.rgbd.population.shrink_to_population`).
         population_min: fewest well measured fruits (diameter std under ``population_good``,
-            metres) for that.
+            metres, or the ``population_fallback`` ones) for that.
         population_fallback: where fewer than ``population_min`` fruits are measured better
             than ``population_good``, the ``population_min`` best measured of those under this
             (metres) make the distribution (0: none; then the frame has no population step).
