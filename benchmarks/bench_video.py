@@ -8,7 +8,8 @@ Videos: ``pomona synth video`` walks (30 fps, a 90-degree arc at 1.5 m with hand
 shake and motion-blurred frames; ArUco boards of 100 mm markers in front of the canopy; touching
 fruits; a fifth of the fruits untextured; red and bicoloured apples, the colours a colour
 segmenter is for, as in ``bench_rgbd.py``). Two sets of seeds: ``validation`` (1, 2: the videos the
-road's settings were looked at on) and ``heldout`` (101, 102: made apart, run only to report).
+road's settings were looked at on) and ``heldout`` (101, 102: made apart, run only to report);
+``--seeds`` runs other seeds as a set (more validation videos, rendered alike).
 Each video is rendered once into ``--work`` (reused by later runs).
 
 Rows per video, all on the same keyframes' poses from pycolmap (the camera's intrinsics given,
@@ -24,6 +25,8 @@ focal length off: ``bench_video_scale.py`` compares the two):
   thread;
 * ``road, true masks``: the same with the true instance masks (the 3D stages alone);
 * ``every 4th frame``: the paper's frame choice (``--every``) with the true masks;
+* ``road, dense``: the road with ``--dense`` (OpenCV SGBM points refine the counted fruits'
+  sizes; about 40 s more a 640x360 video);
 * ``paper RANSAC``: Apple3D's sizing: OpenCV SGBM dense points of the true masks fused over the
   keyframe pairs, multi-sphere RANSAC (3 mm inlier distance, 6 mm sampling, support = points per
   fruit / 3) on the fused cloud (``pomona.video.dense``), spheres matched to the truth the same
@@ -261,6 +264,8 @@ def main(argv: list[str] | None = None) -> int:
         seeds = tuple(args.seeds)
         if args.set == "validation" and set(seeds) & set(SETS["heldout"]):
             ap.error(f"seeds {SETS['heldout']} are held out: not for --set validation")
+        if args.set == "heldout" and not set(seeds) <= set(SETS["heldout"]):
+            ap.error(f"--set heldout takes only the held-out seeds {SETS['heldout']}")
     else:
         seeds = None
     w, h = (int(v) for v in args.resolution.lower().split("x"))

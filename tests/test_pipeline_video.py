@@ -1,6 +1,7 @@
 """The video road end to end on a short generated video: counts, sizes, scale, reruns, errors."""
 
 import json
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -270,10 +271,22 @@ def test_a_size_far_from_the_runs_others_states_a_wider_std():
         VideoConfig(outlier_spreads=-1.0)
 
 
-def test_the_snaps_sizing_widens_the_outliers_stds(monkeypatch):
-    # three fruits: 80, 84 (snapped), 80 mm; median 80, spread 0: the 84 mm one takes 4 mm
-    out, _ = _snap_three(monkeypatch, VideoConfig(outlier_min_fruits=3))
-    assert [r.diameter_std for r in out] == pytest.approx([0.004, np.hypot(0.003, 0.004), 0.004])
+@pytest.mark.parametrize("masks_dir", [None, "maps"])
+def test_find_fruits_widens_the_outliers_stds_of_a_segmenters_masks(monkeypatch, masks_dir):
+    # three fruits: 80, 84, 80 mm; median 80, spread 0: the 84 mm one takes 4 mm, with a
+    # segmenter's masks only (given instance maps are exact)
+    import pomona.pipelines.video as pv
+
+    records = _records_mm([80, 84, 80])
+    monkeypatch.setattr(pv, "point_observations", lambda *a: None)
+    monkeypatch.setattr(pv, "associate", lambda *a: ("t",) * 3)
+    monkeypatch.setattr(pv, "measure_tracks", lambda *a: (records, ["t"] * 3, 0))
+    cfg = VideoConfig(resplit=None, circle_split=None, outlier_min_fruits=3, masks_dir=masks_dir)
+    world = SimpleNamespace(points=None)
+    out = pv.find_fruits(world, [], [], None, cfg, True)[2]
+    assert [r.diameter for r in out] == pytest.approx([0.08, 0.084, 0.08])
+    widened = np.hypot(0.004, 0.004) if masks_dir is None else 0.004
+    assert [r.diameter_std for r in out] == pytest.approx([0.004, widened, 0.004])
 
 
 def test_association_settings_follow_the_masks():

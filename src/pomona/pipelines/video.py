@@ -202,9 +202,9 @@ class VideoConfig:
             fruits that leaves hid in every view, sized 16-26 mm short, had a tall spheroid
             (aspect 1.22-1.57) whose equator took the shortfall. Applied after the
             ``max_relative_std`` cut, so it changes no count. False: the fit's std alone.
-        outlier_spreads: in the counted fruits' last sizing on outlines snapped to the colour
-            edges (:func:`snapped_sizes`: a segmenter's masks; given instance maps are not
-            snapped), a fruit whose diameter lies more than this many spreads from the median
+        outlier_spreads: with a segmenter's masks (given instance maps are exact), after the
+            counted fruits' last sizing (:func:`find_fruits`), a fruit whose diameter lies more
+            than this many spreads from the median
             of the run's counted diameters (spread: 1.4826 x their median absolute deviation)
             has its stated diameter std widened, in quadrature, by the excess: the fruits 10-45
             mm off (leaf edges taken for limb, a neighbour's bleed, a track of few cut masks)
@@ -215,7 +215,7 @@ class VideoConfig:
             96 -> 96 % within 2 std on seeds 1, 2; 1.21 -> 0.89, 91 -> 98 % on seeds 3, 4 (held
             out 101, 102, run once to report: 1.71 -> 1.09, 87 -> 94 %).
             None: off.
-        outlier_min_fruits: fewest counted fruits for ``outlier_spreads`` to apply.
+        outlier_min_fruits: fewest counted fruits for ``outlier_spreads`` to apply (>= 2).
         working_short_px: with a segmenter, keyframes whose shorter side is longer are segmented,
             their instances joined and their fruits sized at a working resolution of this
             shorter side (:mod:`pomona.video.working`: every pixel setting of the masks, the
@@ -278,6 +278,10 @@ class VideoConfig:
             raise InputError("min_views must be >= 2 and max_relative_std > 0")
         if self.outlier_spreads is not None and not self.outlier_spreads >= 0:
             raise InputError(f"outlier_spreads must be >= 0 or None, got {self.outlier_spreads}")
+        if self.outlier_min_fruits < 2:
+            raise InputError(f"outlier_min_fruits must be >= 2, got {self.outlier_min_fruits}")
+        if self.working_short_px is not None:
+            working_size(16, 16, self.working_short_px)  # raises for a size under 16 px
         if not 0 <= self.duplicate_frac < 1:
             raise InputError(f"duplicate_frac must be in [0, 1), got {self.duplicate_frac}")
         if self.fit_threads == 0 or self.fit_threads < -1:
@@ -833,9 +837,8 @@ def snapped_sizes(
     than the snap's own reach (``outline.edges.search_px`` at the fruit's median depth): the
     snap moves no outline point farther, so such a fit is another solution of the outline fit
     (another share of the outline taken as limb or as a merged neighbour), not the edge's
-    correction. Then the sizes far out in the run's own (:func:`size_outlier_doubt`,
-    ``cfg.outlier_spreads``) have their stds widened. Returns the records, numbered as given,
-    and how many kept their unsnapped size."""
+    correction. Returns the records, numbered as given, and how many kept their unsnapped
+    size."""
     sized = _fit_tracks(
         kept, views, tracks, cloud, cfg, _size_range(cfg, metric), None, progress, colors
     )
@@ -848,7 +851,7 @@ def snapped_sizes(
             n_kept += 1
         else:
             out.append(_track_record(found, t, views, r.id))
-    return size_outlier_doubt(out, cfg), n_kept
+    return out, n_kept
 
 
 def size_outlier_doubt(records: list[FruitRecord], cfg: VideoConfig) -> list[FruitRecord]:
@@ -904,7 +907,9 @@ def find_fruits(
     sizes ``cfg.resplit`` and ``cfg.duplicate_frac`` were chosen on).
     The dense ``cloud`` (or None) joins only that last sizing (or, without ``colors``, one of
     its own: :func:`dense_sizes`): which tracks are fruits is the outlines' decision alone, so
-    the points refine the fruits counted without them and never remove one.
+    the points refine the fruits counted without them and never remove one. With a
+    segmenter's masks the sizes far out in the run's own then have their stds widened
+    (:func:`size_outlier_doubt`, ``cfg.outlier_spreads``).
     Returns the views (as cut), all tracks, the records, their tracks and how many tracks were
     not sized."""
     cutting = cfg.resplit is not None and cfg.masks_dir is None
@@ -933,6 +938,8 @@ def find_fruits(
         log.info("%d fruit(s) sized on the masks' own outlines (the snapped fit failed)", n_kept)
     elif cloud is not None and records:
         records = dense_sizes(records, kept, views, tracks, cloud, cfg, metric, progress)
+    if cfg.masks_dir is None:
+        records = size_outlier_doubt(records, cfg)
     if n_dup:
         log.info("%d fruit(s) found twice (two tracks of one fruit) counted once", n_dup)
     return views, tracks, records, kept, n_out
