@@ -565,7 +565,7 @@ def dense_cloud(world: Reconstruction, views, files, kf: Keyframes, und, dense: 
         return None, dviews
 
 
-def _track_points(track: FruitTrack, cloud, views: list[View], least: int = 20):
+def _track_points(track: FruitTrack, cloud, views: list[View], least: int):
     """The dense points of the track's fruit and their sigmas: those whose pixel in the view
     that measured them lies in the track's instance there, in the views as they are now (the
     circle split and the resplit cut and renumber instances after the cloud was made: the
@@ -596,8 +596,8 @@ def _with_points(fit, d_std, obs, outline, pts, sig, dense: DenseConfig, t, view
     dense points that agree with its surface, weighted by their sigmas as measured there
     (:func:`~pomona.video.dense.agreeing_points`), or None to keep ``fit``: too few agree, the
     fit with them fails, or it moves the diameter further than the information the points add
-    allows (twice ``sqrt(d_std^2 - refined std^2)``, the spread of the difference of two nested
-    estimates that agree: then the points are a neighbour's, a leaf's, or SGBM's pull inside
+    allows (``dense.refine_sigmas`` times ``sqrt(d_std^2 - refined std^2)``, the spread of the
+    difference of two nested estimates that agree: then the points are a neighbour's, a leaf's, or SGBM's pull inside
     the outline, not this fruit's surface). Returns the fit and its stated stds."""
     bias = outline.spheroid_bias if fit.model == "spheroid" else outline.sphere_bias
     semi = fit.radius / bias if fit.model == "spheroid" else fit.sphere_radius
@@ -612,7 +612,7 @@ def _with_points(fit, d_std, obs, outline, pts, sig, dense: DenseConfig, t, view
         return None
     r_std, c_std = _with_mask_edge(refined, t, views, edge_px)
     gained = math.sqrt(max(d_std**2 - r_std**2, 0.0))
-    if abs(refined.diameter - fit.diameter) > 2.0 * gained:
+    if abs(refined.diameter - fit.diameter) > dense.refine_sigmas * gained:
         return None
     return refined, r_std, c_std
 

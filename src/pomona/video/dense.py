@@ -210,6 +210,10 @@ class DenseConfig:
         fruit_min_points: fewest fused points of a fruit for them to join its fit.
         gate_sigmas: a fruit's points join its fit only within this many of their measured
             sigmas of the surface its outlines give (:func:`agreeing_points`).
+        refine_sigmas: the fit with the points replaces the outlines' only where its diameter
+            moves by at most this many standard deviations of the difference of the two
+            nested estimates (the square root of the difference of their variances); 2, by
+            reasoning, not swept.
     """
 
     depth_range_m: tuple[float, float] | None = None
@@ -240,6 +244,7 @@ class DenseConfig:
     voxel_size_m: float | None = 0.0015
     fruit_min_points: int = 20
     gate_sigmas: float = 3.0
+    refine_sigmas: float = 2.0
 
     def __post_init__(self) -> None:
         if self.depth_range_m is not None:
@@ -287,8 +292,10 @@ class DenseConfig:
             )
         if self.mask_erode_px < 0 or (self.mask_margin_px or 0) < 0:
             raise InputError("DenseConfig: mask_erode_px and mask_margin_px must be >= 0")
-        if self.fruit_min_points < 1 or not self.gate_sigmas > 0:
-            raise InputError("DenseConfig: fruit_min_points must be >= 1 and gate_sigmas > 0")
+        if self.fruit_min_points < 1 or not self.gate_sigmas > 0 or not self.refine_sigmas > 0:
+            raise InputError(
+                "DenseConfig: fruit_min_points must be >= 1, gate_sigmas and refine_sigmas > 0"
+            )
 
     def depth_range(self) -> tuple[float, float]:
         """``depth_range_m``, or :class:`InputError` when it was not set."""
