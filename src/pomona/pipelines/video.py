@@ -142,6 +142,15 @@ class VideoConfig:
         min_views: keyframes a fruit must be seen in to be sized and counted (two views fix a
             sphere only loosely: on the benchmark most two-view tracks were fragments or
             duplicates).
+        min_view_separation_deg: the views counted toward ``min_views`` are at least this many
+            degrees apart as seen from the track's centre (in view order, a view counts when its
+            camera lies this far from every view counted before); 0: every keyframe counts.
+            Nearly the same view is not new evidence: with every frame of a 1080p walk a
+            keyframe (0.75 degrees apart) slivers of fruits cut by leaves or a marker board
+            held together over 3 keyframes 1-2 degrees apart. 2.5 is half the keyframe rule's
+            mean spacing on the 640x360 benchmark (18 keyframes over 90 degrees), where no
+            track changes; on seed 7's 1080p walk it drops 3 of 7 false fruits and no true one
+            (P 0.781 -> 0.862; 5 degrees would drop a true 3-view fruit of validation seed 2).
         mask_edge_px: standard error of a mask's outline, pixels, that every view of a fruit may
             share (a segmenter that stops short of the skin's edge does so in every keyframe, so
             the outline fit cannot see it or average it away): added to each size's stated
@@ -254,6 +263,7 @@ class VideoConfig:
     dense: DenseConfig | None = None
     diameter_range_mm: tuple[float, float] = (30.0, 140.0)
     min_views: int = 3
+    min_view_separation_deg: float = 2.5
     mask_edge_px: float | None = None
     mask_bleed_px: float | None = None
     mask_misfit_px: float | None = None
@@ -276,6 +286,10 @@ class VideoConfig:
             raise InputError(f"diameter range must be 0 < min < max mm, got {lo}-{hi}")
         if self.min_views < 2 or not self.max_relative_std > 0:
             raise InputError("min_views must be >= 2 and max_relative_std > 0")
+        if not 0 <= self.min_view_separation_deg < 90:
+            raise InputError(
+                f"min_view_separation_deg must be in [0, 90), got {self.min_view_separation_deg}"
+            )
         if self.outlier_spreads is not None and not self.outlier_spreads >= 0:
             raise InputError(f"outlier_spreads must be >= 0 or None, got {self.outlier_spreads}")
         if self.outlier_min_fruits < 2:
@@ -767,7 +781,8 @@ def measure_tracks(
     progress: Progress | None = None,
     fits: dict | None = None,
 ) -> tuple[list[FruitRecord], list[FruitTrack], int]:
-    """One record per track seen in ``cfg.min_views`` keyframes or more, sized from its
+    """One record per track seen in ``cfg.min_views`` keyframes or more (counted
+    ``cfg.min_view_separation_deg`` apart: :func:`distinct_views`), sized from its
     outlines (and its dense points) within ``cfg.max_relative_std``. Returns the records, their
     tracks and how many of the tracks were not sized (too few views, a failed fit, too
     uncertain, or outside the diameter range). ``fits``: sizes found already, by what each
@@ -777,8 +792,9 @@ def measure_tracks(
     applies."""
     records, kept = [], []
     multi = [t for t in tracks if t.multi_view]
-    unsized = sum(t.n_views < cfg.min_views for t in multi)
-    multi = [t for t in multi if t.n_views >= cfg.min_views]
+    seen = [distinct_views(t, views, np.radians(cfg.min_view_separation_deg)) for t in multi]
+    unsized = sum(n < cfg.min_views for n in seen)
+    multi = [t for t, n in zip(multi, seen, strict=True) if n >= cfg.min_views]
     sized = _fit_tracks(multi, views, tracks, cloud, cfg, _size_range(cfg, metric), fits, progress)
     for t, found in zip(multi, sized, strict=True):
         if found is None:
@@ -787,6 +803,22 @@ def measure_tracks(
         records.append(_track_record(found, t, views, len(records) + 1))
         kept.append(t)
     return records, kept, unsized
+
+
+def distinct_views(t: FruitTrack, views: list[View], separation: float) -> int:
+    """How many of track ``t``'s views are at least ``separation`` radians apart as seen from
+    its centre (``t.center``): in view order, a view counts when the direction to its camera
+    is that far from each counted view's. ``separation`` 0: every view counts."""
+    if separation <= 0:
+        return t.n_views
+    cfw = [views[v].cam_from_world for v in t.views]
+    dirs = np.array([-m[:, :3].T @ m[:, 3] for m in cfw]) - t.center
+    dirs /= np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-12)
+    cos_max, kept = np.cos(separation), []
+    for d in dirs:
+        if all(d @ k <= cos_max for k in kept):
+            kept.append(d)
+    return len(kept)
 
 
 def _size_range(cfg: VideoConfig, metric: bool) -> tuple[float, float]:
