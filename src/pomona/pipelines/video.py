@@ -151,6 +151,8 @@ class VideoConfig:
             mean spacing on the 640x360 benchmark (18 keyframes over 90 degrees), where no
             track changes; on seed 7's 1080p walk it drops 3 of 7 false fruits and no true one
             (P 0.781 -> 0.862; 5 degrees would drop a true 3-view fruit of validation seed 2).
+            Held out (seed 107, 1080p, every frame): P 0.800 -> 0.857, R 0.667 -> 0.600, the
+            two lost being slivers of true fruits seen in 3-4 keyframes and sized 15-17 mm small.
         mask_edge_px: standard error of a mask's outline, pixels, that every view of a fruit may
             share (a segmenter that stops short of the skin's edge does so in every keyframe, so
             the outline fit cannot see it or average it away): added to each size's stated
