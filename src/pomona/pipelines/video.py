@@ -729,10 +729,12 @@ def _fit_sized(
     lo, hi = size_range
     if not lo <= fit.diameter <= hi or d_std > cfg.max_relative_std * fit.diameter:
         return None
-    dense = cfg.dense or DenseConfig()
-    pts, sig = _track_points(t, cloud, views, dense.fruit_min_points)
-    if pts is not None:
-        better = _with_points(fit, d_std, obs, outline, pts, sig, dense, t, views, edge_px)
+    if cloud is not None:
+        dense = cfg.dense or DenseConfig()
+        pts, sig = _track_points(t, cloud, views, dense.fruit_min_points)
+        better = None
+        if pts is not None:
+            better = _with_points(fit, d_std, obs, outline, pts, sig, dense, t, views, edge_px)
         if better is not None and lo <= better[0].diameter <= hi:
             fit, d_std, c_std = better
     if cfg.spheroid_doubt and fit.aspect > 1.0:
@@ -813,8 +815,7 @@ def distinct_views(t: FruitTrack, views: list[View], separation: float) -> int:
     is that far from each counted view's. ``separation`` 0: every view counts."""
     if separation <= 0:
         return t.n_views
-    cfw = [views[v].cam_from_world for v in t.views]
-    dirs = np.array([-m[:, :3].T @ m[:, 3] for m in cfw]) - t.center
+    dirs = np.array([views[v].eye for v in t.views]) - t.center
     dirs /= np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-12)
     cos_max, kept = np.cos(separation), []
     for d in dirs:
