@@ -33,3 +33,17 @@ def test_an_instance_from_a_window_is_that_of_its_full_mask():
     assert a.shape == (90, 160) and np.array_equal(a.mask, mask)
     with pytest.raises(InputError, match="empty"):
         CropInstance.from_crop(np.zeros((4, 4), bool), (0, 0), (9, 9), 0.5)
+
+
+def test_a_cropped_instance_covers_the_pixels_of_its_full_mask():
+    rng = np.random.default_rng(3)
+    mask = np.zeros((90, 160), bool)
+    mask[20:31, 100:117] = True
+    mask[25, 99] = True
+    c = CropInstance.from_mask(mask, 0.8)
+    uv = np.column_stack([rng.integers(-5, 170, 4000), rng.integers(-5, 95, 4000)])
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < 160) & (uv[:, 1] >= 0) & (uv[:, 1] < 90)
+    want = np.zeros(len(uv), bool)
+    want[inside] = mask[uv[inside, 1], uv[inside, 0]]
+    assert want.sum() > 20 and np.array_equal(c.covers(uv), want)
+    assert np.array_equal(Instance.from_mask(mask, 0.8).covers(uv), want)

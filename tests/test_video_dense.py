@@ -390,21 +390,6 @@ def test_tree_paper_ransac_baseline(tree):
 
 
 # --- a fruit's points against its outline surface ---------------------------------------------
-def test_surface_residuals_on_a_sphere_and_a_spheroid():
-    from pomona.video.dense import surface_residuals
-
-    rng = np.random.default_rng(0)
-    d = rng.normal(size=(200, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    c = np.array([0.1, -0.2, 1.0])
-    assert surface_residuals(c + 0.037 * d, c, 0.035) == pytest.approx(np.full(200, 0.002))
-    axis = np.array([0.0, 0.0, 1.0])  # an oblate spheroid, semi-axes 40 mm and 32 mm
-    on = c + d * np.array([0.04, 0.04, 0.032])
-    assert np.abs(surface_residuals(on, c, 0.04, 0.8, axis)).max() < 1e-12
-    out = surface_residuals(c + (on - c) * 1.05, c, 0.04, 0.8, axis)
-    assert np.all((out > 0.032 * 0.05 * 0.99) & (out < 0.04 * 0.05 * 1.01))
-
-
 def test_points_sharing_an_offset_know_the_surface_no_better_than_it():
     """400 points 5 mm inside their fruit, scattered by their stated 1 mm, and 50 of another
     fruit 60 mm off: the far ones are set aside, and the rest together weigh as one measurement

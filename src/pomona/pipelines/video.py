@@ -30,6 +30,7 @@ import numpy as np
 
 from pomona.camera import CameraIntrinsics
 from pomona.errors import FitError, InputError
+from pomona.fit.spheroid import spheroid_residuals
 from pomona.io.coco import decode_rle, encode_rle
 from pomona.io.rgbd import write_color_png
 from pomona.io.stage_cache import file_digest, key_digest, load_stage, store_stage
@@ -52,7 +53,6 @@ from pomona.video.dense import (
     agreeing_points,
     dense_fruit_cloud,
     depth_range_from_points,
-    surface_residuals,
 )
 from pomona.video.frames import FrameSource, camera_guess, open_frames, read_rgb
 from pomona.video.keyframes import KeyframeConfig, every_nth, select_keyframes
@@ -82,6 +82,9 @@ from pomona.video.working import (
 )
 
 log = logging.getLogger(__name__)
+
+# The axis of a sphere fit (any axis: its polar and equatorial semi-axes are equal).
+_UP = np.array([0.0, 0.0, 1.0])
 
 _INTRINSICS_SOURCE = {
     "file": "file",
@@ -598,10 +601,7 @@ def _track_points(track: FruitTrack, cloud, views: list[View], least: int):
         xc = cloud.points[sel] @ view.cam_from_world[:, :3].T + view.cam_from_world[:, 3]
         front = xc[:, 2] > 0
         uv = np.rint(view.intrinsics.project(xc[front])).astype(np.int64)
-        h, w = view.intrinsics.height, view.intrinsics.width
-        ok = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-        idx, uv = sel[front][ok], uv[ok]
-        keep[idx[view.instances[i].mask[uv[:, 1], uv[:, 0]]]] = True
+        keep[sel[front][view.instances[i].covers(uv)]] = True
     if keep.sum() < least:
         return None, None
     return cloud.points[keep], cloud.sigma[keep]
@@ -617,7 +617,8 @@ def _with_points(fit, d_std, obs, outline, pts, sig, dense: DenseConfig, t, view
     the outline, not this fruit's surface). Returns the fit and its stated stds."""
     bias = outline.spheroid_bias if fit.model == "spheroid" else outline.sphere_bias
     semi = fit.radius / bias if fit.model == "spheroid" else fit.sphere_radius
-    res = surface_residuals(pts, fit.center, semi, fit.aspect, fit.axis)
+    axis = _UP if fit.axis is None else fit.axis
+    res = spheroid_residuals(pts, fit.center, axis, semi, fit.aspect * semi)
     agree, measured = agreeing_points(res, sig, dense.gate_sigmas)
     if agree.sum() < dense.fruit_min_points:
         return None

@@ -81,6 +81,16 @@ class Instance:
         """Number of mask pixels (counted once)."""
         return np.count_nonzero(self.mask)
 
+    def covers(self, uv: np.ndarray) -> np.ndarray:
+        """(N,) bool: whether each of the (N, 2) integer pixels ``(u, v)`` lies in the mask
+        (pixels outside the image lie in no mask)."""
+        uv = np.asarray(uv, dtype=np.int64).reshape(-1, 2)
+        h, w = self.mask.shape
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        out = np.zeros(len(uv), dtype=bool)
+        out[inside] = self.mask[uv[inside, 1], uv[inside, 0]]
+        return out
+
 
 @runtime_checkable
 class Segmenter(Protocol):

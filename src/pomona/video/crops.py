@@ -78,6 +78,18 @@ class CropInstance:
         full[y0 : y0 + self.crop.shape[0], x0 : x0 + self.crop.shape[1]] = self.crop
         return full
 
+    def covers(self, uv: np.ndarray) -> np.ndarray:
+        """(N,) bool: whether each of the (N, 2) integer pixels ``(u, v)`` of the image lies in
+        the mask (pixels outside the image lie in no mask)."""
+        uv = np.asarray(uv, dtype=np.int64).reshape(-1, 2)
+        y0, x0 = self.origin
+        h, w = self.crop.shape
+        r, c = uv[:, 1] - y0, uv[:, 0] - x0
+        inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+        out = np.zeros(len(uv), dtype=bool)
+        out[inside] = self.crop[r[inside], c[inside]]
+        return out
+
     @property
     def box_xyxy(self) -> np.ndarray:
         """(4,) float64 ``(x0, y0, x1, y1)``, inclusive-exclusive, as ``Instance.box_xyxy``."""

@@ -69,7 +69,6 @@ __all__ = [
     "patchmatch_available",
     "points_per_fruit",
     "select_pairs",
-    "surface_residuals",
 ]
 
 _SGBM_MODES = {
@@ -906,35 +905,13 @@ def dense_fruit_cloud(
 
 
 # --- a fruit's points against its outline fit --------------------------------------------------
-def surface_residuals(
-    points: np.ndarray,
-    center: np.ndarray,
-    semi_axis: float,
-    aspect: float = 1.0,
-    axis: np.ndarray | None = None,
-) -> np.ndarray:
-    """(N,) signed distances (metres, positive outside) of ``points`` (N, 3) from the spheroid of
-    ``center`` (3,), equatorial ``semi_axis`` and polar ``aspect * semi_axis`` about ``axis``
-    (3,) (None: a sphere), along the rays from the centre (exact on a sphere, first order in the
-    distance on a spheroid)."""
-    d = np.asarray(points, dtype=np.float64) - np.asarray(center, dtype=np.float64)
-    n = np.maximum(np.linalg.norm(d, axis=1), 1e-12)
-    if axis is None or aspect == 1.0:
-        return n - semi_axis
-    u = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
-    h = d @ u
-    rho2 = np.maximum(n**2 - h**2, 0.0)
-    t = 1.0 / np.sqrt(rho2 / semi_axis**2 + h**2 / (aspect * semi_axis) ** 2)
-    return n * (1.0 - t)
-
-
 def agreeing_points(
     residuals: np.ndarray, sigma: np.ndarray, gate_sigmas: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Which of a fruit's dense points agree with the surface its outlines give, and their
     sigmas as measured there.
 
-    ``residuals`` (N,) metres from that surface (:func:`surface_residuals`), ``sigma`` (N,) the
+    ``residuals`` (N,) metres from that surface (:func:`pomona.fit.spheroid_residuals`), ``sigma`` (N,) the
     points' stated sigmas, metres. SGBM's points of one fruit share an offset (on the video
     road's clips 2-25 times their stated sigmas, mostly inside the fruit near its outline),
     which is no noise that averages out over the points and, radial, is the fruit's size itself.
