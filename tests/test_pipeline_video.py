@@ -155,6 +155,28 @@ def test_colour_road_counts_most_fruits_without_double_counting(clip, truth_run,
     assert np.mean(z <= 2) >= 0.7 and m.z_rms < 2.5, z
 
 
+def test_colour_road_at_a_working_resolution_sizes_in_the_full_frames_world(
+    clip, truth_run, tmp_path
+):
+    """Masks, association and fits on keyframes resized to 427x240 (the SfM and the markers on
+    the full 640x360 frames): the sizes stay metric and what the user sees is at the full size.
+    Measured: 7 of 14 fruits, 1 false, median error 3.9 mm (full frames: 9 of 14, 1 false,
+    1.5 mm)."""
+    import shutil
+
+    out = tmp_path / "working"
+    shutil.copytree(truth_run[0], out)
+    res = run_video(clip / "video.mp4", out, _cfg(working_short_px=240), clip / "intrinsics.json")
+    assert "sfm" in res.reused and "masks" not in res.reused
+    assert all(i.shape == (360, 640) for insts in res.instances.values() for i in insts)
+    write_video_outputs(out, res, options={}, frame_names=True, title="w")
+    assert json.loads((out / "cameras.json").read_text())["intrinsics"]["width"] == 640
+    m = evaluate_video(read_video_run(out), read_video_truth(clip / "truth.json"))
+    assert m.precision >= 0.8 and m.recall >= 0.45, m.as_dict()
+    assert np.median(np.abs(m.errors)) < 0.006
+    assert abs(m.scale_error) < 0.005
+
+
 def test_outline_settings_follow_the_masks():
     seg = outline_config(VideoConfig())
     given = outline_config(VideoConfig(masks_dir="maps"))
