@@ -30,7 +30,8 @@ focal length off: ``bench_video_scale.py`` compares the two):
 * ``paper RANSAC``: Apple3D's sizing: OpenCV SGBM dense points of the true masks fused over the
   keyframe pairs, multi-sphere RANSAC (3 mm inlier distance, 6 mm sampling, support = points per
   fruit / 3) on the fused cloud (``pomona.video.dense``), spheres matched to the truth the same
-  way.
+  way; ``paper LSF``: the paper's least-squares sphere on the same cloud, one per fruit on the
+  points of that fruit's instances (the fruits as the true-mask row associates them).
 
 * ``outline`` (only when asked, with ``truth``): the fruit-outline stage alone on the true-mask
   row's tracks, the spheroid's analytic Jacobian against forward differences (CPU seconds, and
@@ -106,25 +107,21 @@ def run_row(video: Path, out: Path, cfg: VideoConfig, intrinsics: Path | None):
     return m, res, wall
 
 
-def paper_row(video: Path, res) -> tuple:
-    """Apple3D's sizing on the road's keyframes and poses: SGBM dense points of the (true)
-    masks fused over keyframe pairs, multi-sphere RANSAC on the fused cloud; scored like the
-    road (the spheres carry no uncertainty, so no calibration figure)."""
-    from pomona.video.dense import paper_ransac_spheres, points_per_fruit
+def _track_labels(cloud, tracks) -> np.ndarray:
+    """(N,) the index of the counted fruit whose track holds the instance each point of the
+    cloud was measured in (-1: none)."""
+    owner = {(v, i + 1): k for k, t in enumerate(tracks) for v, i in t.members}
+    pairs = cloud.labels.tolist()
+    return np.array([owner.get((v, i), -1) for v, i in pairs], dtype=np.int64)
 
-    rec, kf = res.reconstruction, res.keyframes
-    # res.instances are on the undistorted keyframes already.
-    views, files = keyframe_views(rec, kf, res.instances, Undistort(None))
-    t0 = time.perf_counter()
-    cloud, dviews = dense_cloud(rec, views, files, kf, undistorter(rec), DenseConfig())
-    spheres = []
-    if cloud is not None and len(cloud):
-        spheres = paper_ransac_spheres(cloud, points_per_fruit(cloud, dviews))
-    wall = time.perf_counter() - t0
+
+def _sphere_run(rec, kf, spheres) -> VideoRun:
+    """The spheres (centre, radius; metres) as a run of the road's keyframes, without
+    uncertainty."""
     cams = {kf.names[kf.files.index(f)]: rec.center(f) for f in rec.names}
     axes = {kf.names[kf.files.index(f)]: rec.cam_from_world[f][2, :3] for f in rec.names}
     n = len(spheres)
-    run = VideoRun(
+    return VideoRun(
         cams,
         axes,
         np.array([s.center for s in spheres]).reshape(-1, 3),
@@ -133,8 +130,31 @@ def paper_row(video: Path, res) -> tuple:
         np.full(n, np.nan),
         np.ones(n),
     )
-    m = evaluate_video(run, read_video_truth(video / "truth.json"))
-    return m, wall, 0 if cloud is None else len(cloud)
+
+
+def paper_row(video: Path, res) -> tuple:
+    """Apple3D's sizing on the road's keyframes and poses: SGBM dense points of the (true)
+    masks fused over keyframe pairs, then multi-sphere RANSAC on the fused cloud, and the
+    paper's least-squares sphere (LSF) per fruit on the points of that fruit's instances (the
+    fruits as the road associates them); scored like the road (the spheres carry no
+    uncertainty, so no calibration figure). Returns the RANSAC and the LSF metrics, the
+    seconds and the fused points."""
+    from pomona.video.dense import paper_lsq_spheres, paper_ransac_spheres, points_per_fruit
+
+    rec, kf = res.reconstruction, res.keyframes
+    # res.instances are on the undistorted keyframes already.
+    views, files = keyframe_views(rec, kf, res.instances, Undistort(None))
+    t0 = time.perf_counter()
+    cloud, dviews = dense_cloud(rec, views, files, kf, undistorter(rec), DenseConfig())
+    spheres, lsq = [], []
+    if cloud is not None and len(cloud):
+        spheres = paper_ransac_spheres(cloud, points_per_fruit(cloud, dviews))
+        lsq = list(paper_lsq_spheres(cloud, _track_labels(cloud, res.tracks)).values())
+    wall = time.perf_counter() - t0
+    truth = read_video_truth(video / "truth.json")
+    m = evaluate_video(_sphere_run(rec, kf, spheres), truth)
+    m_lsq = evaluate_video(_sphere_run(rec, kf, lsq), truth)
+    return m, m_lsq, wall, 0 if cloud is None else len(cloud)
 
 
 def outline_row(res) -> str:
@@ -333,12 +353,14 @@ def main(argv: list[str] | None = None) -> int:
                     f"[{name} seed {seed}] {'outline stage, true masks':30s} {outline_row(truth_res)}"
                 )
             if not args.skip_baseline and "road, true masks" in rows:
-                m, wall, n_pts = paper_row(video, truth_res)
+                m, m_lsq, wall, n_pts = paper_row(video, truth_res)
                 pooled.setdefault("paper RANSAC, true masks", []).append(m)
+                pooled.setdefault("paper LSF, true masks", []).append(m_lsq)
                 print(
                     f"[{name} seed {seed}] {'paper RANSAC, true masks':30s} {_fmt(m, wall)} | "
                     f"{n_pts} fused points"
                 )
+                print(f"[{name} seed {seed}] {'paper LSF, true masks':30s} {_fmt(m_lsq, None)}")
         print(f"\n{name} set, pooled over seeds {set_seeds}:")
         for row, ms in pooled.items():
             print(f"  {row:30s} {_pooled(ms)}")
