@@ -128,6 +128,10 @@ def config_from_args(args: argparse.Namespace):
         raise InputError(f"--working-px must be 0 (full frames) or >= 16, got {args.working_px}")
     if args.ball_mm is not None and not args.ball_mm > 0:
         raise InputError(f"--ball-mm must be positive, got {args.ball_mm}")
+    if args.segmenter == "maskrcnn" and args.masks is None and not args.weights:
+        raise InputError("--segmenter maskrcnn needs --weights MODEL (.pt or .onnx)")
+    if args.weights and not Path(args.weights).is_file():
+        raise InputError(f"--weights {args.weights}: no such file")
     ball = BallConfig(
         diameter_m=None if args.ball_mm is None else args.ball_mm / 1000, color=args.ball_color
     )

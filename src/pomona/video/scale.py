@@ -242,6 +242,7 @@ class ScaleConfig:
             )
         if self.max_reproj_px <= 0 or self.outlier_mad <= 0 or self.min_angle_deg < 0:
             raise InputError("max_reproj_px and outlier_mad must be > 0, min_angle_deg >= 0")
+        _dictionary(self.dictionary)  # an unknown name fails here, before any work
 
 
 @dataclass(frozen=True, eq=False)
