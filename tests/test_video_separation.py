@@ -1,5 +1,7 @@
 """The views a fruit needs (``VideoConfig.min_views``) count keyframes far enough apart."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -61,3 +63,37 @@ def test_nearly_the_same_views_are_not_a_fruits_min_views(angles, counted):
 def test_min_view_separation_is_checked():
     with pytest.raises(InputError, match="min_view_separation_deg"):
         VideoConfig(min_view_separation_deg=-1.0)
+
+
+def test_a_well_seen_fruit_far_from_the_others_is_counted_though_unsized():
+    """A sphere seen in 6 keyframes 8 degrees apart whose fit is held too uncertain (a
+    max_relative_std no fit meets) is not sized; far_unsized counts it with its fit's std when
+    no counted fruit lies near it, and not when one does or when it is seen too seldom."""
+    from pomona.pipelines.video import far_unsized
+    from pomona.records import make_record
+
+    views = _views([0, 8, 16, 24, 32, 40])
+    tracks = (_track(6),)
+    cfg = VideoConfig(
+        masks_dir="given",
+        fit_threads=1,
+        max_relative_std=1e-6,
+        unsized_views=6,
+        outlier_spreads=None,
+    )
+    records, _, n_out = measure_tracks(views, tracks, None, cfg, metric=True)
+    assert (records, n_out) == ([], 1)
+    out, out_kept, n = far_unsized([], [], views, tracks, cfg, metric=True)
+    assert n == 1 and out_kept == [tracks[0]] and out[0].id == 1
+    assert out[0].diameter == pytest.approx(2 * RADIUS, abs=1.5e-3)
+    assert np.linalg.norm(out[0].center - CENTER) < 2e-3 and 0 < out[0].diameter_std < 0.01
+    near = make_record(
+        center=CENTER + np.array([0.1, 0.0, 0.0]), center_std=np.full(3, 0.002), diameter=0.07,
+        diameter_std=0.003, method="outline", score=1.0, id=1, views=9, reference="world",
+    )  # fmt: skip
+    # the near fruit lies 1.43 sums of the radii away
+    assert far_unsized([near], ["n"], views, tracks, replace(cfg, unsized_sep=1.4), True)[2] == 1
+    assert far_unsized([near], ["n"], views, tracks, replace(cfg, unsized_sep=1.5), True)[2] == 0
+    assert far_unsized([], [], views, tracks, replace(cfg, unsized_views=7), True)[2] == 0
+    with pytest.raises(InputError, match="unsized_views"):
+        VideoConfig(unsized_views=2)

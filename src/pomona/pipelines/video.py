@@ -230,6 +230,15 @@ class VideoConfig:
             out 101, 102, run once to report: 1.71 -> 1.09, 87 -> 94 %).
             None: off.
         outlier_min_fruits: fewest counted fruits for ``outlier_spreads`` to apply (>= 2).
+        unsized_views: a track that fails only the ``max_relative_std`` cut is still counted
+            (:func:`far_unsized`) when it is seen in this many keyframes or more (counted
+            ``min_view_separation_deg`` apart) and its fit's centre lies at least
+            ``unsized_sep`` times the sum of the two radii from every fruit counted: a fruit
+            seen that often, where no other is, is a fruit even when its outlines do not size
+            it (a segmenter's ragged, leaf-cut or merged masks); it keeps its fit's large
+            stated std. None: such tracks are not counted.
+        unsized_sep: see ``unsized_views`` (a duplicate track of a counted fruit lies within
+            about one sum of radii of it).
         working_short_px: with a segmenter, keyframes whose shorter side is longer are segmented,
             their instances joined and their fruits sized at a working resolution of this
             shorter side (:mod:`pomona.video.working`: every pixel setting of the masks, the
@@ -281,6 +290,8 @@ class VideoConfig:
     spheroid_doubt: bool = True
     outlier_spreads: float | None = 1.0
     outlier_min_fruits: int = 8
+    unsized_views: int | None = None
+    unsized_sep: float = 1.5
     working_short_px: int | None = None
     fit_threads: int = -1
     seed: int = 0
@@ -297,6 +308,13 @@ class VideoConfig:
             )
         if self.outlier_spreads is not None and not self.outlier_spreads >= 0:
             raise InputError(f"outlier_spreads must be >= 0 or None, got {self.outlier_spreads}")
+        if self.unsized_views is not None and self.unsized_views < self.min_views:
+            raise InputError(
+                f"unsized_views must be None or >= min_views ({self.min_views}), "
+                f"got {self.unsized_views}"
+            )
+        if not self.unsized_sep > 0:
+            raise InputError(f"unsized_sep must be > 0, got {self.unsized_sep}")
         if self.outlier_min_fruits < 2:
             raise InputError(f"outlier_min_fruits must be >= 2, got {self.outlier_min_fruits}")
         if self.working_short_px is not None:
@@ -974,11 +992,60 @@ def find_fruits(
         log.info("%d fruit(s) sized on the masks' own outlines (the snapped fit failed)", n_kept)
     elif cloud is not None and records:
         records = dense_sizes(records, kept, views, tracks, cloud, cfg, metric, progress)
+    if cfg.unsized_views is not None:
+        records, kept, n_far = far_unsized(records, kept, views, tracks, cfg, metric, progress)
+        n_out -= n_far
+        log.info("%d fruit(s) counted that their outlines did not size", n_far)
     if cfg.masks_dir is None:
         records = size_outlier_doubt(records, cfg)
     if n_dup:
         log.info("%d fruit(s) found twice (two tracks of one fruit) counted once", n_dup)
     return views, tracks, records, kept, n_out
+
+
+def far_unsized(
+    records: list[FruitRecord],
+    kept: list[FruitTrack],
+    views: list[View],
+    tracks: tuple[FruitTrack, ...],
+    cfg: VideoConfig,
+    metric: bool,
+    progress: Progress | None = None,
+) -> tuple[list[FruitRecord], list[FruitTrack], int]:
+    """The counted fruits (``records`` of ``kept``) and the tracks seen in
+    ``cfg.unsized_views`` distinct keyframes or more that were not counted only for their
+    stated uncertainty (over ``cfg.max_relative_std``), each whose fit's centre lies at least
+    ``cfg.unsized_sep`` times the sum of the radii from every fruit counted (those given and
+    those added before it, most-seen first), with its fit's stated stds. Returns the records
+    (the added numbered on), their tracks and how many were added."""
+    sep = np.radians(cfg.min_view_separation_deg)
+    counted = {id(t) for t in kept}
+    cands = [
+        (n, t)
+        for t in tracks
+        if t.multi_view
+        and id(t) not in counted
+        and (n := distinct_views(t, views, sep)) >= cfg.unsized_views
+    ]
+    cands.sort(key=lambda c: -c[0])
+    loose = replace(cfg, max_relative_std=math.inf)
+    cand_tracks = [t for _, t in cands]
+    sized = _fit_tracks(
+        cand_tracks, views, tracks, None, loose, _size_range(cfg, metric), None, progress
+    )
+    records, kept, n0 = list(records), list(kept), len(records)
+    for t, found in zip(cand_tracks, sized, strict=True):
+        if found is None:
+            continue
+        fit = found[0]
+        if all(
+            np.linalg.norm(fit.center - r.center)
+            >= cfg.unsized_sep * 0.5 * (fit.diameter + r.diameter)
+            for r in records
+        ):
+            records.append(_track_record(found, t, views, len(records) + 1))
+            kept.append(t)
+    return records, kept, len(records) - n0
 
 
 def _full_size(views: list[View], full: CameraIntrinsics, size) -> dict:
