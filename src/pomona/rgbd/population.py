@@ -125,15 +125,18 @@ def state_disagreement(
     Where the final diameter and the fruit's own 3D sphere differ by ``delta``,
     ``config.disagreement * delta`` joins ``diameter_std`` in quadrature (and the confidence follows): two readings of
     one fruit that differ say how far either may be off, which the fits' own statistics cannot
-    (a colour mask that stops short of the fruit or runs onto a neighbour). Applied after
+    (a colour mask that stops short of the fruit or runs onto a neighbour). With
+    ``config.disagreement_visible``, only for fruit seen less than that share: on field depth
+    the sphere of a well seen fruit is the worse witness, and the gap states its error. Applied after
     :func:`shrink_to_population`, so that it changes what is stated, not what is measured; set so
     that errors over stated uncertainties have about unit RMS through the colour segmenter on
     synthetic sets (``benchmarks/bench_rgbd.py``).
     """
     cfg = config or SizingConfig()
+    below = cfg.disagreement_visible
     return [
         e
-        if e.sphere is None
+        if e.sphere is None or (below is not None and e.visible_fraction >= below)
         else _stated(e, cfg.disagreement * abs(2.0 * float(e.sphere.radius) - e.diameter))
         for e in estimates
     ]

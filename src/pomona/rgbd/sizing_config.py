@@ -103,6 +103,13 @@ class SizingConfig:
             sizes size it instead.
         disagreement: share of the gap between a fruit's final diameter and its 3D sphere's that
             joins its stated uncertainty (see :func:`pomona.rgbd.population.state_disagreement`).
+        disagreement_visible: that gap is stated only for fruit whose seen share
+            (:attr:`pomona.rgbd.estimate.FruitEstimate.visible_fraction`) is under this; None:
+            every fruit. On
+            time-of-flight depth a well seen fruit's sphere errs by several millimetres where its
+            outline errs by one or two, so the gap tells the sphere's error, not the size's;
+            a mostly hidden fruit's short outline is the one the gap catches (0.5 in the field
+            profile; benchmarks/DECISIONS.md).
         largest_width: the outline-based diameter is the outline's largest width (its
             ellipse's major axis) rather than its width across the expected stem direction: a
             fruit that may hang at any angle (wind, a branch) and is oblate, as most apples are,
@@ -160,6 +167,7 @@ class SizingConfig:
     fusion_lateral_shape: float = 0.1
     mask_edge_px: float = 1.5
     disagreement: float = 0.5
+    disagreement_visible: float | None = None
     center_doubt: float = 0.0
     largest_width: bool = False
     minor_weight: float = 0.0
@@ -173,6 +181,10 @@ class SizingConfig:
     def __post_init__(self) -> None:
         if not 0 <= self.minor_weight <= 1:
             raise InputError(f"sizing: minor_weight must be in [0, 1], got {self.minor_weight}")
+        if self.disagreement_visible is not None and not self.disagreement_visible > 0:
+            raise InputError(
+                f"sizing: disagreement_visible must be > 0 or None, got {self.disagreement_visible}"
+            )
         if not self.center_doubt >= 0:
             raise InputError(f"sizing: center_doubt must be >= 0, got {self.center_doubt}")
 
@@ -201,6 +213,7 @@ FIELD_SIZING = {
     "center_doubt": 0.5,
     "population_good": 0.0025,
     "population_fallback": 0.003,
+    "disagreement_visible": 0.5,
 }
 FIELD_SILHOUETTE = {"snap_search_px": 4.0, "rim_tol_px": 1.5}
 
@@ -219,7 +232,9 @@ def field_sizing(base: SizingConfig | None = None) -> SizingConfig:
     radius in doubt by what its centre's disagreement with the sphere's makes to it
     (``center_doubt``: a mostly hidden fruit's short arc on a leaf's edge), and the frame's size
     distribution made of its fruits measured to 2.5 mm (``population_good``; the 3 mm best ones
-    where too few are, ``population_fallback``). The defaults
+    where too few are, ``population_fallback``), and the gap between a fruit's size and its
+    sphere's stated only for fruit seen under half (``disagreement_visible``: the sphere of a well
+    seen fruit is the worse witness on such depth). The defaults
     keep to masks that follow the colour edge of fruit hanging stem up, as the ideal
     benchmark's segmenters give them: there the two-sided search and the largest width each
     cost (benchmarks/DECISIONS.md)."""
