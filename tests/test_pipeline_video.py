@@ -61,6 +61,9 @@ def test_outputs_are_written_and_readable(truth_run):
     assert len(doc["fruits"]) == len(res.records)
     row = doc["fruits"][0]
     assert row["frame_of_reference"] == "world" and len(row["seen_in"]) >= 2
+    classes, class_std = doc["video"]["size_classes"], doc["video"]["size_class_std"]
+    assert list(classes) == list(class_std) and sum(classes.values()) == len(res.records)
+    assert all(s >= 0 for s in class_std.values()) and max(class_std.values()) > 0
     cams = json.loads((out / "cameras.json").read_text())
     assert cams["units"] == "m" and cams["frames"][0]["image"].startswith("frame_")
     assert json.loads((out / "scale.json").read_text())["source"] == "markers"

@@ -3,13 +3,17 @@
 The EU marketing standard for apples (Commission Delegated Regulation (EU) 543/2011, Annex I Part B,
 as amended by (EU) 2019/428) sets a minimum size of 60 mm diameter for every quality class, and
 allows fruit in one package to differ by at most 5 mm (Extra class and Class I, sized by
-diameter). Growers and packers therefore count fruit in 5 mm bands from 60 mm; this module does.
+diameter). Growers and packers therefore count fruit in 5 mm bands from 60 mm; this module does, with each
+band count's standard uncertainty from the fruits' own (:func:`grade_std`).
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
+
+import numpy as np
+from scipy.special import ndtr
 
 EU_MIN_DIAMETER_MM = 60.0
 BAND_MM = 5.0
@@ -42,3 +46,25 @@ def grade(diameters_mm) -> dict[str, int]:
     """Count of fruits per band (every band present, in order)."""
     counts = Counter(size_class(float(d)) for d in diameters_mm)
     return {band: counts.get(band, 0) for band in size_classes()}
+
+
+def grade_std(diameters_mm, stds_mm) -> dict[str, float]:
+    """Per band (every band, in order, as :func:`grade`) the standard uncertainty of its count:
+    ``sqrt(sum_i p_i (1 - p_i))``, ``p_i`` the chance that fruit ``i``'s true diameter lies in
+    the band, its error normal with the stated standard uncertainty (``stds_mm``, same length as
+    ``diameters_mm``; a fruit with no finite positive std counts as certain). Fruits near a
+    band's edges, or sized loosely, make its count uncertain."""
+    d = np.asarray(diameters_mm, dtype=float).reshape(-1)
+    s = np.asarray(stds_mm, dtype=float).reshape(-1)
+    if d.shape != s.shape:
+        raise ValueError(f"grade_std: {d.size} diameters but {s.size} stds")
+    edges = np.concatenate(
+        [[-np.inf], np.arange(EU_MIN_DIAMETER_MM, TOP_MM + BAND_MM / 2, BAND_MM), [np.inf]]
+    )
+    ok = np.isfinite(s) & (s > 0) & np.isfinite(d)
+    cdf = np.empty((d.size, edges.size))
+    cdf[ok] = ndtr((edges[None, :] - d[ok, None]) / s[ok, None])
+    cdf[~ok] = (edges[None, :] > d[~ok, None]).astype(float)
+    p = np.diff(cdf, axis=1)
+    var = (p * (1.0 - p)).sum(axis=0)
+    return {band: float(np.sqrt(v)) for band, v in zip(size_classes(), var, strict=True)}

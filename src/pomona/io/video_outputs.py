@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pomona.grading import grade
+from pomona.grading import grade, grade_std
 from pomona.io.atomic import write_json_atomic
 from pomona.io.pointcloud import merge_meshes, sphere_mesh, write_ply
 from pomona.io.records import records_to_json
@@ -89,6 +89,9 @@ def summary(result: VideoResult) -> dict:
         "single_view_fruits": result.single_view,
         "unsized_fruits": result.unsized,
         "size_classes": grade(d_mm) if metric else None,
+        "size_class_std": grade_std(d_mm, [r.diameter_std * 1000 for r in result.records])
+        if metric
+        else None,
         "units": "m" if metric else "model",
         "timings_s": result.times,
         "reused": list(result.reused),

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from pomona import __version__
-from pomona.grading import grade
+from pomona.grading import grade, grade_std
 from pomona.io.atomic import write_text_atomic
 from pomona.records import FruitRecord, one_per_fruit
 
@@ -163,6 +163,7 @@ def write_report(
     tracked = n_frames > 1 and bool(fruits) and all(f.track is not None for f in fruits)
     sized = one_per_fruit(fruits) if tracked else fruits
     d = np.array([f.diameter * 1000 for f in sized], dtype=float)
+    sd = grade_std(d, [f.diameter_std * 1000 for f in sized])
     cards, sub = _cards(fruits, sized, n_frames, tracked)
     parts = [
         f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
@@ -174,7 +175,10 @@ def write_report(
         "<h2>Sizes</h2>",
         f"<img alt='size histogram' src='{_histogram_png(d)}'>",
         "<h3>EU size bands</h3>",
-        html_table([[k, v] for k, v in grade(d).items()], ["band (mm)", "fruits"]),
+        html_table(
+            [[k, f"{v} ± {sd[k]:.1f}"] for k, v in grade(d).items()],
+            ["band (mm)", "fruits (± std)"],
+        ),
     ]
     parts += [f"<p>{html.escape(n)}</p>" for n in notes]
     if metrics_table:

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from pomona import __version__
-from pomona.grading import BAND_MM, EU_MIN_DIAMETER_MM, TOP_MM, grade
+from pomona.grading import BAND_MM, EU_MIN_DIAMETER_MM, TOP_MM, grade, grade_std
 from pomona.io.atomic import write_bytes_atomic, write_text_atomic
 from pomona.io.video_outputs import sphere_limb
 from pomona.report.html import CSS, html_table, png_data_uri
@@ -173,10 +173,14 @@ def write_video_report(path: Path, result: VideoResult, overlays: list[str], tit
     parts.append(_cards(result, d_mm))
     if metric:
         bands = grade(d_mm)
+        sd = grade_std(d_mm, [r.diameter_std * 1000 for r in result.records])
         parts += [
             "<h2>Sizes</h2>",
             f"<img src='{_histogram(d_mm)}' alt='size histogram'>",
-            html_table([[k, v] for k, v in bands.items()], ["EU size class (mm)", "fruits"]),
+            html_table(
+                [[k, f"{v} ± {sd[k]:.1f}"] for k, v in bands.items()],
+                ["EU size class (mm)", "fruits (± std)"],
+            ),
         ]
     parts += [
         "<h2>Keyframes</h2><p>Yellow: the fruit masks; magenta: each fruit's fitted sphere "
