@@ -227,9 +227,15 @@ def _centre_distances(mask, depth, fx, fy, cx, cy, axis, sin_a, core_fraction):
 
 def implausible_aspect(sil: SilhouetteFit, cfg: SizingConfig) -> bool:
     """Whether the outline's height / width lies beyond ``cfg.aspect_sigmas`` of the fruit
-    aspect prior (log-normal, ``cfg.silhouette.aspect_prior``)."""
+    aspect prior (log-normal, ``cfg.silhouette.aspect_prior``). With ``cfg.aspect_any_angle``,
+    whether its axes' ratio is beyond any a fruit within those sigmas shows at some
+    orientation: a fruit of aspect ``k`` shows its axes in a ratio between 1 and ``k`` (or
+    ``1 / k``), so a flat fruit lying on its side is taller than wide in the image."""
     mu, sigma = cfg.silhouette.aspect_prior
-    return abs(math.log(sil.tan_axes[1] / sil.tan_axes[0]) - mu) > cfg.aspect_sigmas * sigma
+    log_ratio = math.log(sil.tan_axes[1] / sil.tan_axes[0])
+    if cfg.aspect_any_angle:
+        return abs(log_ratio) > abs(mu) + cfg.aspect_sigmas * sigma
+    return abs(log_ratio - mu) > cfg.aspect_sigmas * sigma
 
 
 def one_surface(points: np.ndarray, cfg: SizingConfig) -> bool:

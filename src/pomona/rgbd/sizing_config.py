@@ -83,6 +83,11 @@ class SizingConfig:
         aspect_sigmas: an outline whose height / width lies this many sigmas of the aspect prior
             (``silhouette.aspect_prior``) from a fruit's is not one (a mask run onto a
             neighbour): where the depth is one surface, the sphere sizes the fruit.
+        aspect_any_angle: that test at any orientation of the fruit: an outline is none only
+            where its axes' ratio is beyond any a fruit within ``aspect_sigmas`` shows from some
+            side (:func:`pomona.rgbd.outline.implausible_aspect`; a flattened fruit lying on its
+            side is taller than wide in the image). The field profile's, for fruit that hang at
+            any angle.
         shape_diameter_error, shape_center_error: shape-model uncertainty of an outline-based
             diameter and centre, per unit of diameter and of the hidden share of the outline.
         center_floor: floor on an outline-based centre's uncertainty, metres.
@@ -161,6 +166,7 @@ class SizingConfig:
     center_prior_scale: float = 0.75
     centred_lateral_factor: float = 2.0
     aspect_sigmas: float = 3.5
+    aspect_any_angle: bool = False
     shape_diameter_error: float = 0.06
     shape_center_error: float = 0.05
     center_floor: float = 0.0012
@@ -214,6 +220,7 @@ FIELD_SIZING = {
     "population_good": 0.0025,
     "population_fallback": 0.003,
     "disagreement_visible": 0.5,
+    "aspect_any_angle": True,
 }
 FIELD_SILHOUETTE = {"snap_search_px": 4.0, "rim_tol_px": 1.5}
 
@@ -234,7 +241,8 @@ def field_sizing(base: SizingConfig | None = None) -> SizingConfig:
     distribution made of its fruits measured to 2.5 mm (``population_good``; the 3 mm best ones
     where too few are, ``population_fallback``), and the gap between a fruit's size and its
     sphere's stated only for fruit seen under half (``disagreement_visible``: the sphere of a well
-    seen fruit is the worse witness on such depth). The defaults
+    seen fruit is the worse witness on such depth), and the outline's aspect tested at any
+    orientation (``aspect_any_angle``: a flat fruit on its side is taller than wide). The defaults
     keep to masks that follow the colour edge of fruit hanging stem up, as the ideal
     benchmark's segmenters give them: there the two-sided search and the largest width each
     cost (benchmarks/DECISIONS.md)."""
