@@ -95,5 +95,11 @@ def test_a_well_seen_fruit_far_from_the_others_is_counted_though_unsized():
     assert far_unsized([near], ["n"], views, tracks, replace(cfg, unsized_sep=1.4), True)[2] == 1
     assert far_unsized([near], ["n"], views, tracks, replace(cfg, unsized_sep=1.5), True)[2] == 0
     assert far_unsized([], [], views, tracks, replace(cfg, unsized_views=7), True)[2] == 0
+    # off for given instance maps unless asked, on (4) for a segmenter's masks
+    from pomona.pipelines.video import unsized_views
+
+    assert unsized_views(VideoConfig(masks_dir="given")) == 0 and unsized_views(VideoConfig()) == 4
+    given = replace(cfg, unsized_views=None)
+    assert far_unsized([], [], views, tracks, given, True)[2] == 0
     with pytest.raises(InputError, match="unsized_views"):
         VideoConfig(unsized_views=2)

@@ -99,6 +99,9 @@ Progress = Callable[[str, int, "int | None"], None]
 #: :attr:`VideoConfig.mask_containment` for a segmenter's masks.
 SEGMENTER_CONTAINMENT = 0.8
 
+#: :attr:`VideoConfig.unsized_views` for a segmenter's masks.
+SEGMENTER_UNSIZED_VIEWS = 4
+
 STAGES = ("keyframes", "masks", "sfm", "scale", "fruits", "write")
 
 
@@ -235,10 +238,18 @@ class VideoConfig:
             ``min_view_separation_deg`` apart) and its fit's centre lies at least
             ``unsized_sep`` times the sum of the two radii from every fruit counted: a fruit
             seen that often, where no other is, is a fruit even when its outlines do not size
-            it (a segmenter's ragged, leaf-cut or merged masks); it keeps its fit's large
-            stated std. None: such tracks are not counted.
-        unsized_sep: see ``unsized_views`` (a duplicate track of a counted fruit lies within
-            about one sum of radii of it).
+            it (a segmenter's ragged, leaf-cut or merged masks); it keeps its fit's wide
+            stated std. None: 4 for a segmenter's masks, off for given instance maps; 0: off.
+            On the validation videos (seeds 1-4, ``benchmarks/DECISIONS.md``) the colour road
+            lost 12 of its 20 missed fruits (against the true masks) to masks merged with a
+            neighbour's and 3 to clean tracks whose fits the misfit inflation put over the cut;
+            4 / sep 2.0: P / R 0.937 / 0.761 -> 0.940 / 0.803, diameter RMSE 8.95 -> 10.91 mm
+            (the 5 added fruits sized 7-45 mm off, each within its stated std of 30-190 mm:
+            error / std RMS 0.80 -> 0.81); 5 / 6 / 8 views: R 0.795 / 0.786 / 0.761; sep 1.5:
+            P 0.931. With the true masks (4, 2.0) one fruit more (R 0.923 -> 0.932) but RMSE
+            3.03 -> 3.67 mm: off there.
+        unsized_sep: see ``unsized_views`` (a second track of a counted fruit lies within
+            about one sum of radii of it; on the validation videos 1.5 let one such through).
         working_short_px: with a segmenter, keyframes whose shorter side is longer are segmented,
             their instances joined and their fruits sized at a working resolution of this
             shorter side (:mod:`pomona.video.working`: every pixel setting of the masks, the
@@ -291,7 +302,7 @@ class VideoConfig:
     outlier_spreads: float | None = 1.0
     outlier_min_fruits: int = 8
     unsized_views: int | None = None
-    unsized_sep: float = 1.5
+    unsized_sep: float = 2.0
     working_short_px: int | None = None
     fit_threads: int = -1
     seed: int = 0
@@ -308,9 +319,9 @@ class VideoConfig:
             )
         if self.outlier_spreads is not None and not self.outlier_spreads >= 0:
             raise InputError(f"outlier_spreads must be >= 0 or None, got {self.outlier_spreads}")
-        if self.unsized_views is not None and self.unsized_views < self.min_views:
+        if self.unsized_views not in (None, 0) and self.unsized_views < self.min_views:
             raise InputError(
-                f"unsized_views must be None or >= min_views ({self.min_views}), "
+                f"unsized_views must be None, 0 (off) or >= min_views ({self.min_views}), "
                 f"got {self.unsized_views}"
             )
         if not self.unsized_sep > 0:
@@ -992,7 +1003,7 @@ def find_fruits(
         log.info("%d fruit(s) sized on the masks' own outlines (the snapped fit failed)", n_kept)
     elif cloud is not None and records:
         records = dense_sizes(records, kept, views, tracks, cloud, cfg, metric, progress)
-    if cfg.unsized_views is not None:
+    if unsized_views(cfg):
         records, kept, n_far = far_unsized(records, kept, views, tracks, cfg, metric, progress)
         n_out -= n_far
         log.info("%d fruit(s) counted that their outlines did not size", n_far)
@@ -1001,6 +1012,14 @@ def find_fruits(
     if n_dup:
         log.info("%d fruit(s) found twice (two tracks of one fruit) counted once", n_dup)
     return views, tracks, records, kept, n_out
+
+
+def unsized_views(cfg: VideoConfig) -> int:
+    """The keyframes a track the ``max_relative_std`` cut left unsized needs to be counted
+    (:attr:`VideoConfig.unsized_views`; 0: never)."""
+    if cfg.unsized_views is not None:
+        return cfg.unsized_views
+    return SEGMENTER_UNSIZED_VIEWS if cfg.masks_dir is None else 0
 
 
 def far_unsized(
@@ -1013,19 +1032,20 @@ def far_unsized(
     progress: Progress | None = None,
 ) -> tuple[list[FruitRecord], list[FruitTrack], int]:
     """The counted fruits (``records`` of ``kept``) and the tracks seen in
-    ``cfg.unsized_views`` distinct keyframes or more that were not counted only for their
+    :func:`unsized_views` distinct keyframes or more that were not counted only for their
     stated uncertainty (over ``cfg.max_relative_std``), each whose fit's centre lies at least
     ``cfg.unsized_sep`` times the sum of the radii from every fruit counted (those given and
     those added before it, most-seen first), with its fit's stated stds. Returns the records
     (the added numbered on), their tracks and how many were added."""
+    least = unsized_views(cfg)
+    if not least:
+        return list(records), list(kept), 0
     sep = np.radians(cfg.min_view_separation_deg)
     counted = {id(t) for t in kept}
     cands = [
         (n, t)
         for t in tracks
-        if t.multi_view
-        and id(t) not in counted
-        and (n := distinct_views(t, views, sep)) >= cfg.unsized_views
+        if t.multi_view and id(t) not in counted and (n := distinct_views(t, views, sep)) >= least
     ]
     cands.sort(key=lambda c: -c[0])
     loose = replace(cfg, max_relative_std=math.inf)
