@@ -233,12 +233,13 @@ def run_set(
 def _frame_fruits(res) -> FrameFruits:
     """A frame's measured fruits as tracking registers them (uncertainties floored at 0.1 mm)."""
     rows = [
-        (e.center, e.diameter, max(e.diameter_std, 1e-4), np.maximum(e.center_std, 1e-4))
+        (e.center, e.diameter, ds, np.maximum(e.center_std, 1e-4), min(e.diameter_shared_std, ds))
         for e in (f.estimate for f in res.fruits)
         if e.diameter > 0 and np.isfinite(np.r_[e.center, e.center_std, e.diameter_std]).all()
+        for ds in [max(e.diameter_std, 1e-4)]
     ]
-    c, d, ds, cs = (np.array(v) for v in zip(*rows, strict=True)) if rows else ([],) * 4
-    return FrameFruits(np.reshape(c, (-1, 3)), d, ds, np.reshape(cs, (-1, 3)))
+    c, d, ds, cs, sh = (np.array(v) for v in zip(*rows, strict=True)) if rows else ([],) * 5
+    return FrameFruits(np.reshape(c, (-1, 3)), d, ds, np.reshape(cs, (-1, 3)), sh)
 
 
 def registrations(frames_by_set: dict[str, list[FrameFruits]]) -> tuple[int, int, int, int]:

@@ -95,6 +95,8 @@ def test_the_doubt_is_stated_where_the_outline_cannot_tell():
         )  # fmt: skip
         (out, sph) = state_tall_doubt([est, replace(est, method="sphere")], CAM.fx, cfg)
         assert out.diameter == got and out.diameter_std == pytest.approx(math.hypot(0.002, doubt))
+        # The same error in every view of the fruit: the part a track does not average away.
+        assert out.diameter_shared_std == pytest.approx(doubt) and est.diameter_shared_std == 0
         assert sph == replace(est, method="sphere")
         (plain,) = state_tall_doubt([est], CAM.fx, replace(cfg, tall_doubt=False))
         assert plain == est

@@ -91,6 +91,9 @@ class FruitRecord:
             automatic measure), or ``None``.
         reason: why that measure chose its estimate (e.g. ``"coverage 0.24 < 0.40"``), or
             ``None``.
+        diameter_shared_std: the part of ``diameter_std`` (in quadrature) whose error is the
+            same in every view of the fruit (a tall fruit read by its height), metres; a track
+            does not average it away. 0 where none is stated.
     """
 
     center: np.ndarray
@@ -115,6 +118,7 @@ class FruitRecord:
     sphere: FittedSphere | None = None
     coverage: float | None = None
     reason: str | None = None
+    diameter_shared_std: float = 0.0
 
     @property
     def radius(self) -> float:
@@ -151,10 +155,12 @@ def make_record(
     sphere: FittedSphere | None = None,
     coverage: float | None = None,
     reason: str | None = None,
+    diameter_shared_std: float = 0.0,
 ) -> FruitRecord:
     """The one place a :class:`FruitRecord` is made: checks and normalises its fields.
 
-    ``confidence`` defaults to :func:`size_confidence` of the diameter and its uncertainty.
+    ``confidence`` defaults to :func:`size_confidence` of the diameter and its uncertainty;
+    ``diameter_shared_std`` is kept within ``[0, diameter_std]``.
 
     Raises:
         InputError: a centre that is not 3 numbers, a negative or non-finite diameter, an
@@ -194,6 +200,7 @@ def make_record(
         sphere=sphere,
         coverage=None if coverage is None else float(coverage),
         reason=None if reason is None else str(reason),
+        diameter_shared_std=min(max(float(diameter_shared_std), 0.0), ds),
     )
 
 
@@ -207,7 +214,8 @@ def with_fused(
     track: int,
     views: int,
 ) -> FruitRecord:
-    """``record`` with its track's fused values, the frame's own kept as its ``view``."""
+    """``record`` with its track's fused values, the frame's own kept as its ``view`` (its
+    shared uncertainty kept, within the fused one)."""
     own = record.view or ViewMeasure(record.center, record.diameter, record.diameter_std)
     return replace(
         record,
@@ -215,6 +223,7 @@ def with_fused(
         center_std=np.asarray(center_std, dtype=np.float64).reshape(3),
         diameter=float(diameter),
         diameter_std=float(diameter_std),
+        diameter_shared_std=min(record.diameter_shared_std, float(diameter_std)),
         confidence=size_confidence(float(diameter_std), float(diameter)),
         track=int(track),
         views=int(views),

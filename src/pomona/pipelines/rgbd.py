@@ -460,6 +460,7 @@ def fruit_records(result: FrameResult) -> list[FruitRecord]:
             mask_rle=encode_rle(f.mask),
             n_points=f.estimate.n_points,
             visible_fraction=f.estimate.visible_fraction,
+            diameter_shared_std=f.estimate.diameter_shared_std,
         )
         for k, f in enumerate(result.fruits, start=1)
     ]

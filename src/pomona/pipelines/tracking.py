@@ -23,17 +23,18 @@ from pomona.rgbd.track import FrameFruits, TrackOptions, Tracks, refind_fruits, 
 def frame_fruits(records: list[FruitRecord]) -> tuple[FrameFruits, np.ndarray]:
     """The fruits of one frame's records that can be tracked, and their indices (a record
     without a finite centre, diameter or uncertainty keeps its own values); uncertainties
-    below 0.1 mm are taken as 0.1 mm."""
+    below 0.1 mm are taken as 0.1 mm, the shared part of a diameter's within it."""
     rows, keep = [], []
     for k, r in enumerate(records):
         c, cs, d, ds = r.center, r.center_std, r.diameter, r.diameter_std
         if np.isfinite(np.r_[c, cs, d, ds]).all() and d > 0:
-            rows.append((c, d, max(ds, 1e-4), np.maximum(cs, 1e-4)))
+            ds = max(ds, 1e-4)
+            rows.append((c, d, ds, np.maximum(cs, 1e-4), min(r.diameter_shared_std, ds)))
             keep.append(k)
     if not rows:
         return FrameFruits(np.zeros((0, 3)), [], [], np.zeros((0, 3))), np.zeros(0, dtype=int)
-    c, d, ds, cs = zip(*rows, strict=True)
-    return FrameFruits(np.array(c), np.array(d), np.array(ds), np.array(cs)), np.array(keep)
+    c, d, ds, cs, sh = (np.array(v) for v in zip(*rows, strict=True))
+    return FrameFruits(c, d, ds, cs, sh), np.array(keep)
 
 
 @dataclass(frozen=True)

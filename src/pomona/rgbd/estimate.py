@@ -33,6 +33,10 @@ class FruitEstimate:
             its points are no surface).
         depth_free: located by the outline alone, so that its distance follows its size (a
             larger fruit of the same outline is proportionally farther).
+        diameter_shared_std: the part of ``diameter_std`` (in quadrature, so at most it) whose
+            error is the same in every view of the fruit (a tall fruit's outline read by its
+            height: :func:`pomona.rgbd.population.state_tall_doubt`), metres; a track fuses it
+            as fully correlated across its views (:func:`pomona.rgbd.track.track_fruits`).
     """
 
     center: np.ndarray
@@ -46,6 +50,7 @@ class FruitEstimate:
     silhouette: SilhouetteFit | None = None
     sphere: SphereFit | None = None
     depth_free: bool = False
+    diameter_shared_std: float = 0.0
 
     @property
     def radius(self) -> float:

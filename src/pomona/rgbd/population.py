@@ -168,22 +168,30 @@ def state_tall_doubt(
     uncertainty (``config.tall_doubt`` with ``largest_width``): the reading's RMS error between
     a tall fruit, whose equator is the outline's minor axis, and a flat one, whose equator is
     its major (:func:`pomona.rgbd.outline.tall_doubt`, ``fx`` the colour camera's focal length,
-    pixels). Every view of a tall fruit seen from the side reads its height alike. Applied
-    after :func:`shrink_to_population`, so that it changes what is stated, not what is
+    pixels). Every view of a tall fruit seen from the side reads its height alike, so the term
+    is also the estimate's ``diameter_shared_std``, which a track does not average away.
+    Applied after :func:`shrink_to_population`, so that it changes what is stated, not what is
     measured."""
     cfg = config or SizingConfig()
     if not (cfg.largest_width and cfg.tall_doubt):
         return list(estimates)
     return [
-        _stated(e, tall_doubt(e.silhouette, cfg, fx) * e.diameter)
+        _stated(e, tall_doubt(e.silhouette, cfg, fx) * e.diameter, shared=True)
         if e.silhouette is not None and e.method.startswith("silhouette")
         else e
         for e in estimates
     ]
 
 
-def _stated(e: FruitEstimate, extra: float) -> FruitEstimate:
+def _stated(e: FruitEstimate, extra: float, shared: bool = False) -> FruitEstimate:
     """``e`` with ``extra`` (metres) joined to its diameter's stated std in quadrature, and the
-    confidence that follows."""
+    confidence that follows; with ``shared`` (an error the same in every view of the fruit)
+    joined to its ``diameter_shared_std`` too."""
     std = math.hypot(e.diameter_std, extra)
-    return replace(e, diameter_std=std, confidence=size_confidence(std, e.diameter))
+    common = math.hypot(e.diameter_shared_std, extra) if shared else e.diameter_shared_std
+    return replace(
+        e,
+        diameter_std=std,
+        diameter_shared_std=common,
+        confidence=size_confidence(std, e.diameter),
+    )

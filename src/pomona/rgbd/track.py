@@ -62,21 +62,30 @@ class FrameFruits:
         diameter_std: (n,) float their standard uncertainties, metres (> 0).
         center_std: (n, 3) float standard uncertainties of the centres along the camera's
             x, y, z axes, metres (> 0).
+        diameter_shared_std: (n,) float the part of ``diameter_std`` (in quadrature, so at
+            most it) whose error is the same in every view of the fruit
+            (:attr:`pomona.rgbd.estimate.FruitEstimate.diameter_shared_std`), metres; ``None``:
+            none (zeros).
     """
 
     centers: np.ndarray
     diameters: np.ndarray
     diameter_std: np.ndarray
     center_std: np.ndarray
+    diameter_shared_std: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         c = np.asarray(self.centers, dtype=float).reshape(-1, 3)
         n = len(c)
+        shared = self.diameter_shared_std
         fields = {
             "centers": c,
             "diameters": np.asarray(self.diameters, dtype=float).reshape(n),
             "diameter_std": np.asarray(self.diameter_std, dtype=float).reshape(n),
             "center_std": np.asarray(self.center_std, dtype=float).reshape(n, 3),
+            "diameter_shared_std": np.zeros(n)
+            if shared is None
+            else np.asarray(shared, dtype=float).reshape(n),
         }
         for k, v in fields.items():
             if not np.isfinite(v).all():
@@ -86,6 +95,12 @@ class FrameFruits:
             raise InputError("fruit diameters and their uncertainties must be positive")
         if (fields["center_std"] <= 0).any():
             raise InputError("fruit centre uncertainties must be positive")
+        shared = fields["diameter_shared_std"]
+        if (shared < 0).any() or (shared > fields["diameter_std"]).any():
+            raise InputError(
+                "a fruit's shared diameter uncertainty must be in [0, its diameter_std] (the"
+                " part of that std the same in every view)"
+            )
 
     def __len__(self) -> int:
         return len(self.centers)
@@ -413,12 +428,18 @@ class _Joiner:
         return frames, len(order)
 
 
-def _fuse_diameters(d: np.ndarray, s: np.ndarray, rho: float) -> tuple[float, float, np.ndarray]:
+def _fuse_diameters(
+    d: np.ndarray, s: np.ndarray, rho: float, c: np.ndarray | None = None
+) -> tuple[float, float, np.ndarray]:
     """(mean, std, used) of one track's view diameters ``d`` with uncertainties ``s``: the
     inverse-variance mean, views beyond ``OUTLIER_SIGMAS`` left out one by one (the worst
-    first) while more than two remain, its uncertainty that of views correlated by ``rho``
+    first) while more than two remain. Of each view's std, ``c`` (default none) is an error the
+    same in every view (:attr:`FrameFruits.diameter_shared_std`), the rest ``u = sqrt(s^2 -
+    c^2)`` its own: the mean's uncertainty is that of the own parts correlated by ``rho``
     (:attr:`TrackOptions.view_correlation`), widened by the Birge ratio where the views scatter
-    more than they state."""
+    more than their own parts state, joined in quadrature to the weighted mean of ``c``, which
+    no number of views averages away."""
+    c = np.zeros(len(d)) if c is None else c
     use = np.ones(len(d), dtype=bool)
     while True:
         w = 1.0 / s[use] ** 2
@@ -431,11 +452,13 @@ def _fuse_diameters(d: np.ndarray, s: np.ndarray, rho: float) -> tuple[float, fl
             break
         use[worst] = False
     n = int(use.sum())
-    var *= 1.0 + rho * (n - 1)
+    wn = w / np.sum(w)
+    u = np.sqrt(np.maximum(s[use] ** 2 - c[use] ** 2, 0.0))
+    own = float(np.sum(wn**2 * u**2)) * (1.0 + rho * (n - 1))
     if n > 1:
-        chi2 = float(np.sum(((d[use] - mean) / s[use]) ** 2)) / (n - 1)
-        var *= max(1.0, chi2)
-    return mean, float(np.sqrt(var)), use
+        chi2 = float(np.sum(((d[use] - mean) / np.maximum(u, 1e-4)) ** 2)) / (n - 1)
+        own *= max(1.0, chi2)
+    return mean, float(np.sqrt(own + float(wn @ c[use]) ** 2)), use
 
 
 def _poses(n: int, regs: list[tuple[int, int, Registration]]) -> tuple[np.ndarray, np.ndarray]:
@@ -540,7 +563,8 @@ def track_fruits(frames: list[FrameFruits], options: TrackOptions | None = None)
             continue
         d = np.array([frames[k].diameters[i] for k, i in mem])
         s = np.array([frames[k].diameter_std[i] for k, i in mem])
-        mean, std, used = _fuse_diameters(d, s, rho)
+        c = np.array([frames[k].diameter_shared_std[i] for k, i in mem])
+        mean, std, used = _fuse_diameters(d, s, rho, c)
         for k, i in mem:
             out_d[k][i], out_ds[k][i] = mean, std
             views[k][i] = int(used.sum())
