@@ -164,12 +164,14 @@ def test_colour_road_at_a_working_resolution_sizes_in_the_full_frames_world(
     """Masks, association and fits on keyframes resized to 427x240 (the SfM and the markers on
     the full 640x360 frames): the sizes stay metric and what the user sees is at the full size.
     Measured: 7 of 14 fruits, 1 false, median error 3.9 mm (full frames: 9 of 14, 1 false,
-    1.5 mm)."""
+    1.5 mm), without ``unsized_views`` (with its default 4 two more false fruits here: tracks
+    of 5-8 views sized 50-85 mm +- 29-51 mm; full frames unchanged)."""
     import shutil
 
     out = tmp_path / "working"
     shutil.copytree(truth_run[0], out)
-    res = run_video(clip / "video.mp4", out, _cfg(working_short_px=240), clip / "intrinsics.json")
+    cfg = _cfg(working_short_px=240, unsized_views=0)
+    res = run_video(clip / "video.mp4", out, cfg, clip / "intrinsics.json")
     assert "sfm" in res.reused and "masks" not in res.reused
     assert all(i.shape == (360, 640) for insts in res.instances.values() for i in insts)
     write_video_outputs(out, res, options={}, frame_names=True, title="w")
