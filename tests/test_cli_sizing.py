@@ -26,7 +26,7 @@ def test_ideal_profile_is_the_default_sizing():
 def test_field_profile_settings_and_an_explicit_mask_edge():
     cfg = _config("--sizing", "field").sizing
     assert cfg.largest_width and cfg.silhouette.snap_search_px == 4.0
-    assert cfg.silhouette.rim_tol_px == 1.5 and cfg.mask_edge_px == 1.0
+    assert cfg.silhouette.rim_tol_px == 1.5 and cfg.mask_edge_px == 0.8
     cfg = _config("--sizing", "field", "--mask-edge-px", "0.5", "--diameter-range-mm", "40", "90")
     assert cfg.sizing.mask_edge_px == 0.5 and cfg.sizing.largest_width
     assert cfg.sizing.prior.radius_bounds == pytest.approx((0.02, 0.045))

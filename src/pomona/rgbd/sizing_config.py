@@ -213,7 +213,7 @@ FIELD_SIZING = {
     "minor_weight": 0.1,
     "tall_doubt": True,
     "sphere_radius_rmse": 6.0,
-    "mask_edge_px": 1.0,
+    "mask_edge_px": 0.8,
     "flat_max_share": 0.4,
     "leaf_green_a": 8.0,
     "center_doubt": 0.5,
