@@ -14,14 +14,9 @@ from pomona.errors import InputError
 from pomona.pipelines.tracking import track_records
 from pomona.records import make_record, with_fused
 from pomona.rgbd.track import FrameFruits, TrackOptions, track_fruits
+from test_track_view_correlation import CENTRES, CSTD, DIAMS
 
 SD, SHARED = 0.004, 0.003
-CENTRES = np.array(
-    [[-0.3, -0.2, 1.2], [0.0, -0.25, 1.3], [0.3, -0.1, 1.25], [-0.2, 0.2, 1.35],
-     [0.1, 0.15, 1.2], [0.35, 0.3, 1.4]]
-)  # fmt: skip
-DIAMS = np.array([0.070, 0.075, 0.080, 0.068, 0.085, 0.072])
-CSTD = np.array([0.002, 0.002, 0.004])
 
 
 def _frames(shared, offsets=(0.0, 0.0, 0.0)):
