@@ -308,7 +308,9 @@ def test_find_fruits_widens_the_outliers_stds_of_a_segmenters_masks(monkeypatch,
     monkeypatch.setattr(pv, "point_observations", lambda *a: None)
     monkeypatch.setattr(pv, "associate", lambda *a: ("t",) * 3)
     monkeypatch.setattr(pv, "measure_tracks", lambda *a: (records, ["t"] * 3, 0))
-    cfg = VideoConfig(resplit=None, circle_split=None, outlier_min_fruits=3, masks_dir=masks_dir)
+    cfg = VideoConfig(
+        resplit=None, circle_split=None, outlier_min_fruits=3, masks_dir=masks_dir, unsized_views=0
+    )
     world = SimpleNamespace(points=None)
     out = pv.find_fruits(world, [], [], None, cfg, True)[2]
     assert [r.diameter for r in out] == pytest.approx([0.08, 0.084, 0.08])
