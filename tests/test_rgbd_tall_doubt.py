@@ -70,7 +70,9 @@ def _side_on(a, c, dist, cam=CAM):
 
 
 def test_the_doubt_is_stated_where_the_outline_cannot_tell():
-    a, cfg = 0.04, field_sizing()
+    # A 1 px mask edge in the axes' ratio (the profile's 0.8 px knows it sharper, so that a
+    # side-on tall fruit's doubt is 39 % of its error here rather than 43 %).
+    a, cfg = 0.04, replace(field_sizing(), mask_edge_px=1.0)
     assert cfg.tall_doubt and cfg.largest_width
     share = {}
     for c in (0.031, 0.046):  # flat (aspect 0.78), tall (1.15), both from the side
