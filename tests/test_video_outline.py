@@ -164,7 +164,7 @@ def test_half_hidden_fruit_keeps_its_size():
     # Without the asymmetry (every crack taken as limb) the cut edge shrinks the fruit.
     naive = fit_outline_sphere(
         _observations(rv, f.id, mask_fn=left_half_hidden),
-        OutlineConfig(limb_k=1e6, start_scale_px=5.0),
+        OutlineConfig(limb_k=1e6, start_scale_px=5.0, refit_misfit=None),
     )
     assert naive.diameter < f.diameter_m - 5e-3
 
@@ -406,3 +406,26 @@ def test_fit_on_spread_views_then_all_agrees(fits):
     assert 0.5 < np.sqrt(np.mean(np.square(z))) < 1.3
     with pytest.raises(InputError, match="fit_views"):
         OutlineConfig(fit_views=2)
+
+
+def test_a_fit_that_took_a_leafs_edge_for_limb_is_fitted_again():
+    """A fruit 60 % hidden in every view behind the same diagonal edge: the fit that takes the
+    edge for limb settles on a body half the size at a limb misfit over 1 px; the refit with a
+    stricter limb test (``refit_limb_k``) finds the fruit (measured: -48.2 mm at 1.06 px
+    against +0.9 mm at 0.29 px)."""
+    rv = rendered(1)
+    f = next(g for g in rv.scene.fruits if g.id == 12)
+
+    def diagonal(i, m):
+        ys, xs = np.nonzero(m)
+        yy, xx = np.mgrid[: m.shape[0], : m.shape[1]]
+        s = (yy - ys.mean()) + (xx - xs.mean())
+        return m & (s >= np.quantile(s[m], 0.6))
+
+    obs = _observations(rv, f.id, mask_fn=diagonal)
+    once = fit_outline_sphere(obs, OutlineConfig(refit_misfit=None))
+    again = fit_outline_sphere(obs)
+    assert once.misfit_px > 0.9 and once.diameter < f.diameter_m - 0.02
+    assert abs(again.diameter - f.diameter_m) < 3e-3 and again.misfit_px < 0.5
+    with pytest.raises(InputError, match="refit"):
+        OutlineConfig(refit_limb_k=0.0)

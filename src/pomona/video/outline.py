@@ -56,7 +56,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -124,6 +124,21 @@ class OutlineConfig:
         misfit_ref_px: the limb misfit (:attr:`OutlineSphere.misfit_px`) of a good fit (pixel
             quantisation and shape); above it occlusion edges were taken for limb and the
             statistical part is multiplied by ``(misfit / misfit_ref_px) ** 2``.
+        refit_misfit, refit_limb_k: a fit whose limb misfit exceeds ``refit_misfit`` times
+            ``misfit_ref_px`` took occlusion edges for limb (a fruit hidden in part in every view: the edges of
+            the leaves across it agree with a smaller body nearer the camera well enough to
+            hold the fit there); it is fitted again with ``limb_k`` = ``refit_limb_k``, which
+            sets more of the outline aside, and the refit is kept when it states the size
+            surely enough: its ``diameter_std`` under ``refit_gain`` times the first fit's (the
+            misfit's inflation gone, against less coverage; a refit that merely trades one
+            doubt for another is no better evidence) and it keeps an outline in
+            ``refit_min_views`` views or more (what it sets aside leaves too little limb in
+            fewer to tell a fruit from instances of several joined by mistake). On
+            the benchmark's validation videos with the true masks, fits over 0.9 px (2x
+            ``misfit_ref_px``) erred by -45 to +39 mm, their refits mostly within 3 mm at
+            0.3-0.5 px (``benchmarks/DECISIONS.md``); below it a stricter ``limb_k`` sets true
+            limb aside and errs more. Spheroid fits only (a sphere's misfit on a flattened or
+            tall fruit is its shape's). None: no refit.
         coverage_ref, coverage_power: the shape-model terms grow as
             ``(coverage_ref / coverage) ** coverage_power`` below ``coverage_ref`` (a fruit seen
             in part says less about its shape).
@@ -170,6 +185,10 @@ class OutlineConfig:
     spheroid_std: float = 0.005
     view_clustered: bool = True
     misfit_ref_px: float = 0.45
+    refit_misfit: float | None = 2.0
+    refit_limb_k: float = 1.5
+    refit_gain: float = 0.5
+    refit_min_views: int = 4
     coverage_ref: float = 0.8
     coverage_power: float = 3.0
     center_shape_std: float = 0.006
@@ -199,6 +218,12 @@ class OutlineConfig:
             )
         if not self.aspect_prior[1] > 0:
             raise InputError("OutlineConfig: aspect_prior's sigma must be > 0")
+        if self.refit_misfit is not None and not (
+            self.refit_misfit > 0 and self.refit_limb_k > 0 and 0 < self.refit_gain <= 1
+        ):
+            raise InputError(
+                "OutlineConfig: refit_misfit and refit_limb_k must be > 0, refit_gain in (0, 1]"
+            )
 
 
 @dataclass(frozen=True)
@@ -644,6 +669,23 @@ def fit_outline_sphere(
         )
     pts, psig = _check_points(points, point_sigma)
     data = _make_data([views[i] for i in keep], pts, psig)
+    fit = _fit_views(data, views, keep, pts, psig, cfg, up)
+    limit = None if cfg.refit_misfit is None else cfg.refit_misfit * cfg.misfit_ref_px
+    if fit.model != "spheroid" or limit is None or fit.misfit_px <= limit:
+        return fit
+    try:
+        strict = _fit_views(data, views, keep, pts, psig, replace(cfg, limb_k=cfg.refit_limb_k), up)
+    except FitError as exc:
+        log.debug("refit with limb_k %.2f failed (%s)", cfg.refit_limb_k, exc)
+        return fit
+    if strict.n_views < cfg.refit_min_views:
+        return fit
+    return strict if strict.diameter_std < cfg.refit_gain * fit.diameter_std else fit
+
+
+def _fit_views(data: OutlineData, views, keep, pts, psig, cfg: OutlineConfig, up) -> OutlineSphere:
+    """The fit of :func:`fit_outline_sphere` under ``cfg``: first on ``cfg.fit_views`` views
+    spread by direction and finished on all, or (failing that, or with few views) on all."""
     spread = _spread_views(data, cfg.fit_views)
     if spread is not None:
         try:
