@@ -124,21 +124,20 @@ class OutlineConfig:
         misfit_ref_px: the limb misfit (:attr:`OutlineSphere.misfit_px`) of a good fit (pixel
             quantisation and shape); above it occlusion edges were taken for limb and the
             statistical part is multiplied by ``(misfit / misfit_ref_px) ** 2``.
-        refit_misfit, refit_limb_k: a fit whose limb misfit exceeds ``refit_misfit`` times
-            ``misfit_ref_px`` took occlusion edges for limb (a fruit hidden in part in every view: the edges of
-            the leaves across it agree with a smaller body nearer the camera well enough to
-            hold the fit there); it is fitted again with ``limb_k`` = ``refit_limb_k``, which
-            sets more of the outline aside, and the refit is kept when it states the size
-            surely enough: its ``diameter_std`` under ``refit_gain`` times the first fit's (the
-            misfit's inflation gone, against less coverage; a refit that merely trades one
-            doubt for another is no better evidence) and it keeps an outline in
-            ``refit_min_views`` views or more (what it sets aside leaves too little limb in
-            fewer to tell a fruit from instances of several joined by mistake). On
-            the benchmark's validation videos with the true masks, fits over 0.9 px (2x
-            ``misfit_ref_px``) erred by -45 to +39 mm, their refits mostly within 3 mm at
-            0.3-0.5 px (``benchmarks/DECISIONS.md``); below it a stricter ``limb_k`` sets true
-            limb aside and errs more. Spheroid fits only (a sphere's misfit on a flattened or
-            tall fruit is its shape's). None: no refit.
+        refit_misfit, refit_limb_k, refit_gain, refit_min_views: a spheroid fit whose limb
+            misfit exceeds ``refit_misfit`` times ``misfit_ref_px`` took occlusion edges for limb
+            (a fruit hidden in part in every view: the edges of the leaves across it agree with
+            a smaller body nearer the camera well enough to hold the fit there). It is fitted
+            again with ``limb_k`` = ``refit_limb_k``, which sets more of the outline aside, and
+            the refit is kept when it states the size surely enough (its ``diameter_std`` under
+            ``refit_gain`` times the first fit's: the misfit's inflation gone, against less
+            coverage) and keeps an outline in ``refit_min_views`` views or more (fewer leave
+            too little limb to tell a fruit from instances of several joined by mistake). On
+            validation seed 4 with the true masks the six fits over 0.9 px erred by -45 to +39
+            mm and their refits by -33 to +5; below it a stricter ``limb_k`` sets true limb
+            aside and errs more. Validation seeds 1-4: true-mask recall 0.923 -> 0.966 at the
+            same sizes (``benchmarks/DECISIONS.md``). Not for the sphere model (its misfit on a
+            flattened or tall fruit is its shape's). ``refit_misfit`` None: no refit.
         coverage_ref, coverage_power: the shape-model terms grow as
             ``(coverage_ref / coverage) ** coverage_power`` below ``coverage_ref`` (a fruit seen
             in part says less about its shape).
