@@ -95,6 +95,12 @@ def test_a_well_seen_fruit_far_from_the_others_is_counted_though_unsized():
     assert far_unsized([near], ["n"], views, tracks, replace(cfg, unsized_sep=1.4), True)[2] == 1
     assert far_unsized([near], ["n"], views, tracks, replace(cfg, unsized_sep=1.5), True)[2] == 0
     assert far_unsized([], [], views, tracks, replace(cfg, unsized_views=7), True)[2] == 0
+    # its cameras span 40 degrees as seen from it: a narrower arc leaves its depth unknown
+    from pomona.pipelines.video import view_span
+
+    assert np.degrees(view_span(CENTER, tracks[0], views)) == pytest.approx(40.0, abs=0.5)
+    assert far_unsized([], [], views, tracks, replace(cfg, unsized_span_deg=39), True)[2] == 1
+    assert far_unsized([], [], views, tracks, replace(cfg, unsized_span_deg=41), True)[2] == 0
     # off for given instance maps unless asked, on (4) for a segmenter's masks
     from pomona.pipelines.video import unsized_views
 
@@ -103,3 +109,5 @@ def test_a_well_seen_fruit_far_from_the_others_is_counted_though_unsized():
     assert far_unsized([], [], views, tracks, given, True)[2] == 0
     with pytest.raises(InputError, match="unsized_views"):
         VideoConfig(unsized_views=2)
+    with pytest.raises(InputError, match="unsized_span_deg"):
+        VideoConfig(unsized_span_deg=-1.0)

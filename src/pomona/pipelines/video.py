@@ -252,6 +252,11 @@ class VideoConfig:
             fruit more; the 2 s test clip at a 427x240 working resolution two false fruits.
         unsized_sep: see ``unsized_views`` (a second track of a counted fruit lies within
             about one sum of radii of it; on the validation videos 1.5 let one such through).
+        unsized_span_deg: such a track's keyframes must also see it from directions at least
+            this far apart (degrees, from its fit's centre): seen over a narrower arc its depth
+            along the rays, so its distance from the counted fruits, is not known. The true
+            fruits it counted on the validation videos spanned 36-82 degrees; the false one on
+            seed 7's 1080p walk at every frame 10.
         working_short_px: with a segmenter, keyframes whose shorter side is longer are segmented,
             their instances joined and their fruits sized at a working resolution of this
             shorter side (:mod:`pomona.video.working`: every pixel setting of the masks, the
@@ -305,6 +310,7 @@ class VideoConfig:
     outlier_min_fruits: int = 8
     unsized_views: int | None = None
     unsized_sep: float = 2.0
+    unsized_span_deg: float = 20.0
     working_short_px: int | None = None
     fit_threads: int = -1
     seed: int = 0
@@ -328,6 +334,8 @@ class VideoConfig:
             )
         if not self.unsized_sep > 0:
             raise InputError(f"unsized_sep must be > 0, got {self.unsized_sep}")
+        if not 0 <= self.unsized_span_deg < 180:
+            raise InputError(f"unsized_span_deg must be in [0, 180), got {self.unsized_span_deg}")
         if self.outlier_min_fruits < 2:
             raise InputError(f"outlier_min_fruits must be >= 2, got {self.outlier_min_fruits}")
         if self.working_short_px is not None:
@@ -856,6 +864,14 @@ def distinct_views(t: FruitTrack, views: list[View], separation: float) -> int:
     return len(kept)
 
 
+def view_span(center: np.ndarray, t: FruitTrack, views: list[View]) -> float:
+    """The widest angle (radians) between two of track ``t``'s cameras as seen from
+    ``center`` (3,), metres."""
+    dirs = np.array([views[v].eye for v in t.views]) - center
+    dirs /= np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-12)
+    return float(np.arccos(np.clip((dirs @ dirs.T).min(), -1.0, 1.0)))
+
+
 def _size_range(cfg: VideoConfig, metric: bool) -> tuple[float, float]:
     """The diameters (metres) a fruit may have: ``cfg.diameter_range_mm``, or any without a
     metric scale."""
@@ -1060,6 +1076,8 @@ def far_unsized(
         if found is None:
             continue
         fit = found[0]
+        if view_span(fit.center, t, views) < np.radians(cfg.unsized_span_deg):
+            continue
         if all(
             np.linalg.norm(fit.center - r.center)
             >= cfg.unsized_sep * 0.5 * (fit.diameter + r.diameter)
