@@ -247,9 +247,9 @@ class VideoConfig:
             (the 5 added fruits sized 7-45 mm off, each within its stated std of 30-190 mm:
             error / std RMS 0.80 -> 0.81); 5 / 6 / 8 views: R 0.795 / 0.786 / 0.761; sep 1.5:
             P 0.931. With the true masks (4, 2.0) one fruit more (R 0.923 -> 0.932) but RMSE
-            3.03 -> 3.67 mm: off there. Outside the regime it was chosen in it adds false
-            fruits: seed 7's 1080p walk at every frame (120 keyframes) P 0.862 -> 0.833, no
-            fruit more; the 2 s test clip at a 427x240 working resolution two false fruits.
+            3.03 -> 3.67 mm: off there. Outside the regime it was chosen in it can add false
+            fruits: the 2 s test clip at a 427x240 working resolution two (seed 7's 1080p walk
+            at every frame one, before ``unsized_span_deg``).
         unsized_sep: see ``unsized_views`` (a second track of a counted fruit lies within
             about one sum of radii of it; on the validation videos 1.5 let one such through).
         unsized_span_deg: such a track's keyframes must also see it from directions at least
