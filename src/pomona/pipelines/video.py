@@ -855,8 +855,7 @@ def distinct_views(t: FruitTrack, views: list[View], separation: float) -> int:
     is that far from each counted view's. ``separation`` 0: every view counts."""
     if separation <= 0:
         return t.n_views
-    dirs = np.array([views[v].eye for v in t.views]) - t.center
-    dirs /= np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-12)
+    dirs = _view_dirs(t.center, t, views)
     cos_max, kept = np.cos(separation), []
     for d in dirs:
         if all(d @ k <= cos_max for k in kept):
@@ -867,9 +866,14 @@ def distinct_views(t: FruitTrack, views: list[View], separation: float) -> int:
 def view_span(center: np.ndarray, t: FruitTrack, views: list[View]) -> float:
     """The widest angle (radians) between two of track ``t``'s cameras as seen from
     ``center`` (3,), metres."""
-    dirs = np.array([views[v].eye for v in t.views]) - center
-    dirs /= np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-12)
+    dirs = _view_dirs(center, t, views)
     return float(np.arccos(np.clip((dirs @ dirs.T).min(), -1.0, 1.0)))
+
+
+def _view_dirs(center: np.ndarray, t: FruitTrack, views: list[View]) -> np.ndarray:
+    """(n, 3) unit directions from ``center`` to track ``t``'s cameras, in view order."""
+    dirs = np.array([views[v].eye for v in t.views]) - center
+    return dirs / np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-12)
 
 
 def _size_range(cfg: VideoConfig, metric: bool) -> tuple[float, float]:
