@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from itertools import pairwise
 
 import numpy as np
 from scipy.special import ndtr
@@ -32,14 +33,16 @@ def size_class(diameter_mm: float) -> str:
     return f"{lo:.0f}-{lo + BAND_MM:.0f}"
 
 
+def _band_edges() -> np.ndarray:
+    """(B - 1,) the bands' inner edges, mm: 60, 65, ..., 90."""
+    return np.arange(EU_MIN_DIAMETER_MM, TOP_MM + BAND_MM / 2, BAND_MM)
+
+
 def size_classes() -> list[str]:
     """All bands in order, smallest first."""
-    bands = [f"<{EU_MIN_DIAMETER_MM:.0f}"]
-    lo = EU_MIN_DIAMETER_MM
-    while lo < TOP_MM:
-        bands.append(f"{lo:.0f}-{lo + BAND_MM:.0f}")
-        lo += BAND_MM
-    return [*bands, f">={TOP_MM:.0f}"]
+    e = _band_edges()
+    inner = [f"{lo:.0f}-{hi:.0f}" for lo, hi in pairwise(e)]
+    return [f"<{EU_MIN_DIAMETER_MM:.0f}", *inner, f">={TOP_MM:.0f}"]
 
 
 def grade(diameters_mm) -> dict[str, int]:
@@ -58,9 +61,7 @@ def grade_std(diameters_mm, stds_mm) -> dict[str, float]:
     s = np.asarray(stds_mm, dtype=float).reshape(-1)
     if d.shape != s.shape:
         raise ValueError(f"grade_std: {d.size} diameters but {s.size} stds")
-    edges = np.concatenate(
-        [[-np.inf], np.arange(EU_MIN_DIAMETER_MM, TOP_MM + BAND_MM / 2, BAND_MM), [np.inf]]
-    )
+    edges = np.concatenate([[-np.inf], _band_edges(), [np.inf]])
     ok = np.isfinite(s) & (s > 0) & np.isfinite(d)
     cdf = np.empty((d.size, edges.size))
     cdf[ok] = ndtr((edges[None, :] - d[ok, None]) / s[ok, None])
