@@ -54,9 +54,10 @@ def register(subparsers) -> None:
     p.add_argument(
         "--sizing",
         choices=SIZING_CHOICES,
-        default="ideal",
-        help="RGB-D road: the sizing profile, as pomona rgbd --sizing (ideal, default; field for "
-        "a real sensor's frames; it tracks with the field profile too)",
+        default="auto",
+        help="RGB-D road: the sizing profile, as pomona rgbd --sizing (auto, default: ideal "
+        "when every tree's frames are pomona's simulated ideal-sensor ones, else field, for "
+        "a real sensor's frames; it tracks with the same profile)",
     )
     p.add_argument("--redo", action="store_true", help="run complete trees again too")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -69,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
     import distributed  # noqa: F401 - its import sets its loggers' levels, reset below
 
     from pomona.errors import InputError
+    from pomona.io.provenance import sizing_profile_for
     from pomona.orchard import (
         OrchardSettings,
         cluster_client,
@@ -89,11 +91,14 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} exists and is not a folder")
     trees = read_manifest(args.manifest, road=args.road)
+    profile = sizing_profile_for(args.sizing, [t.path for t in trees if t.road == "rgbd"])
+    if args.sizing == "auto" and any(t.road == "rgbd" for t in trees):
+        print(f"RGB-D sizing profile: {profile} (--sizing ideal|field to choose)", file=sys.stderr)
     settings = OrchardSettings(
-        rgbd=RGBDConfig(sizing=sizing_profile(args.sizing)),
+        rgbd=RGBDConfig(sizing=sizing_profile(profile)),
         seed=args.seed,
         every=args.every,
-        track=False if args.no_track else track_profile(args.sizing),
+        track=False if args.no_track else track_profile(profile),
     )
     out.mkdir(parents=True, exist_ok=True)
     with cluster_client(args.scheduler, args.workers) as client:

@@ -12,9 +12,9 @@ from pomona.camera import PRESETS
 if TYPE_CHECKING:
     from pomona.rgbd.sizing_config import SizingConfig
 
-#: ``--sizing``'s choices: :data:`pomona.rgbd.sizing_config.SIZING_PROFILES`, spelled here so
-#: that parsing the command line does not load the road.
-SIZING_CHOICES = ("ideal", "field")
+#: ``--sizing``'s choices: ``auto`` and :data:`pomona.rgbd.sizing_config.SIZING_PROFILES`,
+#: spelled here so that parsing the command line does not load the road.
+SIZING_CHOICES = ("auto", "ideal", "field")
 
 
 def register(subparsers) -> None:
@@ -107,10 +107,11 @@ def _road_options(p) -> None:
     p.add_argument(
         "--sizing",
         choices=SIZING_CHOICES,
-        default="ideal",
-        help="the sizing profile: ideal (default) for masks that follow the fruit's colour edge "
-        "and fruit hanging stem up, as on the simulator's renders; field for a real sensor's "
-        "frames: the mask's edge searched on both sides for the colour edge, the outline's rim "
+        default="auto",
+        help="the sizing profile: auto (default) is ideal for pomona's simulated ideal-sensor "
+        "frames (a truth.json of 'pomona synth' beside them) and field for any other; ideal for "
+        "masks that follow the fruit's colour edge and fruit hanging stem up, as on the "
+        "simulator's renders; field for a real sensor's frames: the mask's edge searched on both sides for the colour edge, the outline's rim "
         "by consensus (leaf bits, missed shaded sides left out), the diameter as the outline's "
         "largest width (fruit at any angle) with the doubt between a tall and a flat fruit in "
         "its uncertainty, and a track's views taken as sharing more of their errors (its fused "
@@ -122,7 +123,7 @@ def _road_options(p) -> None:
         default=None,
         metavar="PX",
         help="how far the masks' edges may lie off the fruit's limb, pixels, stated in every "
-        "size's uncertainty (the profile's: 1.5 ideal, 1.0 field; 0 for exact masks)",
+        "size's uncertainty (the profile's: 1.5 ideal, 0.8 field; 0 for exact masks)",
     )
     p.add_argument(
         "--cluster",
@@ -208,9 +209,19 @@ def build_config(args: argparse.Namespace):
                 "never" if args.no_cluster else args.cluster
             ]
         ),
-        sizing=sizing_options(args.sizing, (lo / 1000, hi / 1000), args.mask_edge_px),
+        sizing=sizing_options(chosen_profile(args), (lo / 1000, hi / 1000), args.mask_edge_px),
         pointnet=_pointnet(args.pointnet),
     )
+
+
+def chosen_profile(args: argparse.Namespace) -> str:
+    """The sizing (and tracking) profile of the run: ``--sizing``, with ``auto`` resolved on
+    the input (:func:`pomona.io.provenance.sizing_profile_for`; raw frames registered with
+    ``--rig`` are a real rig's)."""
+    from pomona.io.provenance import sizing_profile_for
+
+    source = args.seq or args.color
+    return sizing_profile_for(args.sizing, [] if args.rig or not source else [source])
 
 
 def sizing_options(
@@ -353,7 +364,15 @@ def run(args: argparse.Namespace) -> int:
 
     opencv_single_thread()
     config = build_config(args)
+    profile = chosen_profile(args)
     frames, label = frames_from_args(args)
+    if args.sizing == "auto" and not args.quiet:
+        what = "" if profile == "ideal" else "not "
+        print(
+            f"sizing profile: {profile} (the frames are {what}pomona's simulated ideal-sensor "
+            "ones; --sizing ideal|field to choose)",
+            file=sys.stderr,
+        )
     bar = None
     if not args.quiet:
         from tqdm import tqdm
@@ -375,7 +394,7 @@ def run(args: argparse.Namespace) -> int:
             rng_seed=args.seed,
             jobs=args.jobs,
             title=f"pomona: fruits in {label}",
-            track=False if args.no_track else track_profile(args.sizing),
+            track=False if args.no_track else track_profile(profile),
         )
     finally:
         if bar is not None:
