@@ -6,6 +6,7 @@ from pomona.segment2d.base import (
     available_segmenters,
     check_inputs,
     make_segmenter,
+    mask_covers,
     masks_complete,
     register_segmenter,
 )
@@ -20,6 +21,7 @@ __all__ = [
     "check_inputs",
     "fruit_chromaticity",
     "make_segmenter",
+    "mask_covers",
     "masks_complete",
     "register_segmenter",
 ]

@@ -23,9 +23,23 @@ __all__ = [
     "available_segmenters",
     "check_inputs",
     "make_segmenter",
+    "mask_covers",
     "masks_complete",
     "register_segmenter",
 ]
+
+
+def mask_covers(mask: np.ndarray, origin: tuple[int, int], uv: np.ndarray) -> np.ndarray:
+    """(N,) bool: whether each of the (N, 2) integer image pixels ``(u, v)`` lies in ``mask``,
+    an (h, w) bool window of the image whose top-left pixel is ``origin`` ``(row, column)``
+    (pixels outside the window lie in no mask)."""
+    uv = np.asarray(uv, dtype=np.int64).reshape(-1, 2)
+    h, w = mask.shape
+    r, c = uv[:, 1] - origin[0], uv[:, 0] - origin[1]
+    inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+    out = np.zeros(len(uv), dtype=bool)
+    out[inside] = mask[r[inside], c[inside]]
+    return out
 
 
 @dataclass(frozen=True)
@@ -84,12 +98,7 @@ class Instance:
     def covers(self, uv: np.ndarray) -> np.ndarray:
         """(N,) bool: whether each of the (N, 2) integer pixels ``(u, v)`` lies in the mask
         (pixels outside the image lie in no mask)."""
-        uv = np.asarray(uv, dtype=np.int64).reshape(-1, 2)
-        h, w = self.mask.shape
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-        out = np.zeros(len(uv), dtype=bool)
-        out[inside] = self.mask[uv[inside, 1], uv[inside, 0]]
-        return out
+        return mask_covers(self.mask, (0, 0), uv)
 
 
 @runtime_checkable

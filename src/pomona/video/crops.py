@@ -17,7 +17,7 @@ from functools import cached_property
 import numpy as np
 
 from pomona.errors import InputError
-from pomona.segment2d import Instance
+from pomona.segment2d import Instance, mask_covers
 
 __all__ = ["ColorPatches", "CropInstance"]
 
@@ -81,14 +81,7 @@ class CropInstance:
     def covers(self, uv: np.ndarray) -> np.ndarray:
         """(N,) bool: whether each of the (N, 2) integer pixels ``(u, v)`` of the image lies in
         the mask (pixels outside the image lie in no mask)."""
-        uv = np.asarray(uv, dtype=np.int64).reshape(-1, 2)
-        y0, x0 = self.origin
-        h, w = self.crop.shape
-        r, c = uv[:, 1] - y0, uv[:, 0] - x0
-        inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
-        out = np.zeros(len(uv), dtype=bool)
-        out[inside] = self.crop[r[inside], c[inside]]
-        return out
+        return mask_covers(self.crop, self.origin, uv)
 
     @property
     def box_xyxy(self) -> np.ndarray:
