@@ -98,6 +98,7 @@ def test_field_profile_on_a_field_frame(tmp_path: Path, capsys):
     options = json.loads((out / "fruits.json").read_text())["options"]
     assert options["sizing"]["largest_width"] is True
     assert "sizing profile: field" in capsys.readouterr().err
+    assert "Sized with the field profile" in (out / "report.html").read_text()
     assert main(["evaluate", str(out), "--truth", str(seq / "truth.json")]) == 0
     metrics = json.loads((out / "evaluation.json").read_text())["overall"]
     assert metrics["recall"] >= 0.85 and metrics["precision"] >= 0.95

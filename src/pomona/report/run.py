@@ -42,6 +42,15 @@ def write_run_report(
             f"{len(noise)} frame(s) ({min(noise):.1f}-{max(noise):.1f} mm); the spheres' inlier "
             "distance follows it (time-of-flight cameras 1-2 mm, stereo ones several mm)."
         )
+    sizing = (doc.get("options") or {}).get("sizing")
+    if isinstance(sizing, dict) and "largest_width" in sizing:
+        notes.append(
+            "Sized with the field profile (a real sensor's masks and fruit at any angle: the "
+            "outline's largest width, the doubt between a tall and a flat fruit stated)."
+            if sizing["largest_width"]
+            else "Sized with the ideal profile (masks that follow the fruit's colour edge, fruit "
+            "hanging stem up, as on pomona's simulated ideal-sensor frames)."
+        )
     failed = doc.get("failed_frames") or []
     if failed:
         notes.append(
