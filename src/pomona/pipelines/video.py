@@ -57,6 +57,7 @@ from pomona.video.dense import (
 from pomona.video.frames import FrameSource, camera_guess, open_frames, read_rgb
 from pomona.video.keyframes import KeyframeConfig, every_nth, select_keyframes
 from pomona.video.outline import OutlineConfig, fit_outline_sphere
+from pomona.video.pairs import PairConfig, split_pairs
 from pomona.video.resplit import (
     CircleSplitConfig,
     ResplitConfig,
@@ -211,6 +212,12 @@ class VideoConfig:
         resplit: for a segmenter's masks, each sized fruit's instances cut to its projected
             outline (the rest is another fruit merged into the mask) and the fruits found again
             (:func:`pomona.video.resplit.split_by_spheres`); None: one pass.
+        pairs: for a segmenter's masks, with ``resplit``, each track seen in ``min_views``
+            keyframes that was not sized is fitted with two spheres jointly
+            (:func:`pomona.video.pairs.split_pairs`: two touching fruits merged into one mask in
+            most keyframes); where the evidence takes two fruits, its instances are cut between
+            them before the second association, which (with the normal sizing) finds and sizes
+            each from its own outlines. None (the default): off.
         max_relative_std: a fruit whose diameter's standard uncertainty exceeds this share of
             the diameter is not counted as sized (reported among the unsized).
         spheroid_doubt: a counted fruit whose spheroid came out taller than wide (aspect above 1)
@@ -304,6 +311,7 @@ class VideoConfig:
     duplicate_frac: float = 0.6
     circle_split: CircleSplitConfig | None = field(default_factory=CircleSplitConfig)
     resplit: ResplitConfig | None = field(default_factory=ResplitConfig)
+    pairs: PairConfig | None = None
     max_relative_std: float = 0.25
     spheroid_doubt: bool = True
     outlier_spreads: float | None = 1.0
@@ -1009,11 +1017,23 @@ def find_fruits(
         obs = point_observations(world, files, views)
         tracks = associate(views, associate_config(cfg), world.points, obs)
         records, kept, n_out = measure_tracks(views, tracks, None, cfg, metric, progress, fits)
+        sized = {id(t) for t in kept}
         records, kept, n_dup = drop_duplicates(records, kept, cfg.duplicate_frac)
         if k == rounds or not records:
             break
         spheres = [(r.center, 0.5 * r.diameter) for r in records]
         cut, n_cut = split_by_spheres(views, kept, spheres, cfg.resplit)
+        if cfg.pairs is not None:
+            cut, pairs = split_pairs(
+                cut,
+                tracks,
+                pair_candidates(tracks, sized, views, cfg),
+                outline_config(cfg),
+                cfg.pairs,
+                float(np.median([r.diameter for r in records])),
+            )
+            log.info("%d track(s) of two touching fruits cut between them", len(pairs))
+            n_cut += len(pairs)
         if not n_cut:
             break
         log.info("%d instance(s) held a second fruit; associating again", n_cut)
@@ -1034,6 +1054,20 @@ def find_fruits(
     if n_dup:
         log.info("%d fruit(s) found twice (two tracks of one fruit) counted once", n_dup)
     return views, tracks, records, kept, n_out
+
+
+def pair_candidates(
+    tracks: tuple[FruitTrack, ...], sized: set, views: list[View], cfg: VideoConfig
+) -> list[FruitTrack]:
+    """The tracks seen in ``cfg.min_views`` distinct keyframes or more whose ids are not in
+    ``sized`` (the tracks the outline fit sized): those :func:`split_pairs` may find two fruits
+    in."""
+    sep = np.radians(cfg.min_view_separation_deg)
+    return [
+        t
+        for t in tracks
+        if t.multi_view and id(t) not in sized and distinct_views(t, views, sep) >= cfg.min_views
+    ]
 
 
 def unsized_views(cfg: VideoConfig) -> int:

@@ -13,6 +13,8 @@ One module per stage, each with its own settings dataclass:
   :mod:`pomona.video.ball`'s from a reference ball;
 * :mod:`pomona.video.associate`: each fruit's 2D instances joined across keyframes;
 * :mod:`pomona.video.outline`: a fruit's sphere from the viewing cones of its outlines;
+* :mod:`pomona.video.pairs`: two touching fruits merged into one track, two spheres fitted to its
+  outlines jointly and its instances cut between them;
 * :mod:`pomona.video.dense`: masked dense points of the fruit surfaces and the paper's
   multi-sphere RANSAC on them (the baseline).
 
