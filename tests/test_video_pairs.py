@@ -64,16 +64,13 @@ def test_two_touching_fruits_merged_in_every_view_are_two():
         assert (merged ^ _render(cfw, PAIR[:1])).sum() > 100  # both seen, one mask
         views.append(View(f"v{k}", cfw, K, (CropInstance.from_mask(merged, 0.9),)))
     track = FruitTrack(tuple((k, 0) for k in range(len(cams))), np.zeros(3), 0.07)
-    cut, pairs = split_pairs(views, [track], [track], OUTLINE, PairConfig())
-    assert len(pairs) == 1 and pairs[0].accepted and pairs[0].gain > 100
+    cut, splits = split_pairs(views, [track], [track], OUTLINE, PairConfig())
+    assert len(splits) == 1 and splits[0].pair.accepted and splits[0].pair.gain > 100
     # The pair decides the cut; each fruit is sized again from its own piece's outlines (the
     # other piece, nearer the camera or not, set aside as its occluder where it is in front).
-    p = pairs[0]
-    tracks = [
-        FruitTrack(tuple((k, j) for k in range(len(cams))), p.centers[j], p.radii[j])
-        for j in (0, 1)
-    ]
+    p, tracks = splits[0].pair, splits[0].fruits
     assert all(len(v.instances) == 2 for v in cut)
+    assert [len(t.members) for t in tracks] == [len(cams), len(cams)]
     fits = [fit_outline_sphere(outline_observations(t, cut, tracks), SPHERE) for t in tracks]
     found = sorted(fits, key=lambda f: f.center[0])
     for fit, (c, r) in zip(found, PAIR, strict=True):
@@ -102,8 +99,8 @@ def test_a_fruit_cut_by_a_leaf_is_not_split():
         for k, c in enumerate(cams)
     ]
     track = FruitTrack(tuple((k, 0) for k in range(len(cams))), PAIR[0][0], R1)
-    cut, pairs = split_pairs(views, [track], [track], OUTLINE)
-    assert not pairs and all(len(v.instances) == 1 for v in cut)
+    cut, splits = split_pairs(views, [track], [track], OUTLINE)
+    assert not splits and all(len(v.instances) == 1 for v in cut)
 
 
 def test_clear_errors():

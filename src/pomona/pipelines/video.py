@@ -1023,21 +1023,14 @@ def find_fruits(
             break
         spheres = [(r.center, 0.5 * r.diameter) for r in records]
         cut, n_cut = split_by_spheres(views, kept, spheres, cfg.resplit)
-        if cfg.pairs is not None:
-            cut, pairs = split_pairs(
-                cut,
-                tracks,
-                pair_candidates(tracks, sized, views, cfg),
-                outline_config(cfg),
-                cfg.pairs,
-                float(np.median([r.diameter for r in records])),
-            )
-            log.info("%d track(s) of two touching fruits cut between them", len(pairs))
-            n_cut += len(pairs)
         if not n_cut:
             break
         log.info("%d instance(s) held a second fruit; associating again", n_cut)
         views = cut
+    if cfg.pairs is not None and cutting and records:
+        views, tracks, records, kept, n_out = pair_fruits(
+            views, tracks, records, kept, sized, n_out, cfg, metric, progress
+        )
     if colors is not None and records:
         records, n_kept = snapped_sizes(
             records, kept, views, tracks, cloud, cfg, metric, colors, progress
@@ -1054,6 +1047,42 @@ def find_fruits(
     if n_dup:
         log.info("%d fruit(s) found twice (two tracks of one fruit) counted once", n_dup)
     return views, tracks, records, kept, n_out
+
+
+def pair_fruits(views, tracks, records, kept, sized, n_out, cfg: VideoConfig, metric, progress):
+    """The tracks not sized (``sized``: the ids of those that were) that two touching fruits
+    explain (:func:`pomona.video.pairs.split_pairs`) cut into one track per fruit, each sized
+    from its own outlines (the normal sizing) and counted unless it is a counted fruit's
+    duplicate. Returns the views (as cut), all tracks (each split one replaced by its two),
+    the records, their tracks and how many tracks are not sized."""
+    cands = pair_candidates(tracks, sized, views, cfg)
+    typical = float(np.median([r.diameter for r in records]))
+    views, splits = split_pairs(views, tracks, cands, outline_config(cfg), cfg.pairs, typical)
+    if not splits:
+        return views, tracks, records, kept, n_out
+    gone = {id(s.track) for s in splits}
+    tracks = tuple(t for t in tracks if id(t) not in gone) + tuple(
+        f for s in splits for f in s.fruits if f.multi_view
+    )
+    new = [f for s in splits for f in s.fruits if f.multi_view]
+    sep = np.radians(cfg.min_view_separation_deg)
+    new = [f for f in new if distinct_views(f, views, sep) >= cfg.min_views]
+    sized_new = _fit_tracks(new, views, tracks, None, cfg, _size_range(cfg, metric), None, progress)
+    n0 = len(records)
+    records, kept = list(records), list(kept)
+    for t, found in zip(new, sized_new, strict=True):
+        if found is not None:
+            records.append(_track_record(found, t, views, len(records) + 1))
+            kept.append(t)
+    n_sized = len(records) - n0
+    records, kept, _ = drop_duplicates(records, kept, cfg.duplicate_frac)
+    log.info(
+        "%d track(s) held two touching fruits: %d of their fruits sized, %d counted",
+        len(splits),
+        n_sized,
+        len(records) - n0,
+    )
+    return views, tracks, records, kept, n_out - len(splits) + 2 * len(splits) - n_sized
 
 
 def pair_candidates(

@@ -46,7 +46,14 @@ from pomona.video.outline import OutlineConfig, OutlineObservation, mask_outline
 
 log = logging.getLogger(__name__)
 
-__all__ = ["OutlinePair", "PairConfig", "accept_pair", "fit_outline_pair", "split_pairs"]
+__all__ = [
+    "OutlinePair",
+    "PairConfig",
+    "PairSplit",
+    "accept_pair",
+    "fit_outline_pair",
+    "split_pairs",
+]
 
 _QUANT_PX = 1.0 / math.sqrt(12.0)
 
@@ -77,6 +84,11 @@ class PairConfig:
         size_sigma: with a typical diameter given (:func:`fit_outline_pair`'s ``diameter``),
             the sigma of the Gaussian prior on each sphere's log radius about it: a ragged
             merged mask otherwise lets a pair of small spheres take parts of it.
+        min_coverage: least :attr:`OutlinePair.coverage` of each fruit (a sphere that explains
+            a few cracks of a ragged mask is no fruit's rim).
+        min_size_frac: least diameter of each fruit (its outline sphere's times
+            ``sphere_bias``) over the typical one, where that is given (a colour segmenter's
+            masks that hold a fruit in part split into two small ones).
         sphere_bias: the typical diameter over an outline sphere's (the outline fit's
             ``sphere_bias``: a sphere tangent to an apple's outlines is smaller than its maximum
             cross-section).
@@ -94,6 +106,8 @@ class PairConfig:
     pad_px: float = 1.0
     min_area_px: int = 20
     size_sigma: float = 0.15
+    min_coverage: float = 0.2
+    min_size_frac: float = 0.65
     sphere_bias: float = 1.07
 
     def __post_init__(self) -> None:
@@ -118,6 +132,8 @@ class OutlinePair:
         gain: the evidence for two over one (:attr:`PairConfig.min_gain`).
         views: (2,) how many views support each fruit (``min_view_px`` limb cracks).
         sigma_px: the pair's robust residual sigma, pixels.
+        coverage: (2,) each fruit's limb cracks over those of its whole projected rim (about
+            ``8 rho`` cracks for a disc of ``rho`` pixels), mean over the views.
         accepted: whether :func:`accept_pair` took it.
         reason: why not (empty when accepted).
     """
@@ -128,6 +144,7 @@ class OutlinePair:
     gain: float
     views: tuple[int, int]
     sigma_px: float
+    coverage: tuple[float, float] = (0.0, 0.0)
     accepted: bool = False
     reason: str = ""
 
@@ -306,6 +323,14 @@ def _damped_gauss_newton(model, data: OutlineData, sw: np.ndarray, x, max_iter: 
     return x
 
 
+def _coverage(counts: np.ndarray, c: np.ndarray, r: float, data: OutlineData) -> float:
+    """Mean over views of ``counts`` (limb cracks per view) over a whole digitised rim's."""
+    dist = np.linalg.norm(c - data.view_eyes, axis=1)
+    f = np.array([np.median(data.scale[data.view_of == i]) for i in range(data.n_views)])
+    rho = f * np.arcsin(np.clip(r / dist, 0.0, 1.0))
+    return float(np.mean(np.clip(counts / np.maximum(8.0 * rho, 1.0), 0.0, 1.0)))
+
+
 def _cost(e: np.ndarray, sigma: float, k: float) -> float:
     """Sum of squared residuals over ``sigma``, each capped at ``k ** 2``."""
     return float(np.sum(np.minimum((e / sigma) ** 2, k * k)))
@@ -415,10 +440,11 @@ def fit_outline_pair(
     c1, c2 = _cost(e1, sigma, cfg.limb_k), _cost(e2, sigma, cfg.limb_k)
     gain = n * math.log(max(c1, 1e-12) / max(c2, 1e-12)) - 4 * math.log(n)
     near = pair.nearer(x, data)
-    views = []
+    views, cover = [], []
     for j in (0, 1):
         counts = np.bincount(data.view_of[(w > 0) & (near == j)], minlength=data.n_views)
         views.append(int(np.sum(counts >= pc.min_view_px)))
+        cover.append(_coverage(counts, x[4 * j : 4 * j + 3], x[4 * j + 3], data))
     found = OutlinePair(
         centers=np.array([x[:3], x[4:7]]),
         radii=np.array([x[3], x[7]]),
@@ -426,21 +452,29 @@ def fit_outline_pair(
         gain=float(gain),
         views=(views[0], views[1]),
         sigma_px=sigma,
+        coverage=(cover[0], cover[1]),
     )
-    reason = accept_pair(found, cfg, pc)
+    reason = accept_pair(found, cfg, pc, diameter)
     return OutlinePair(**{**found.__dict__, "accepted": not reason, "reason": reason})
 
 
-def accept_pair(pair: OutlinePair, outline: OutlineConfig, config: PairConfig) -> str:
-    """Why ``pair`` is not two fruits ("" when it is): a size out of range (or at its bound),
-    a fruit with limb in too few views, the two too close (one fruit) or too far apart, or too
-    little evidence over one sphere."""
+def accept_pair(
+    pair: OutlinePair, outline: OutlineConfig, config: PairConfig, diameter: float | None = None
+) -> str:
+    """Why ``pair`` is not two fruits ("" when it is): a size out of range (or at its bound) or,
+    with the fruits' typical ``diameter`` (metres), under ``config.min_size_frac`` of it; a
+    fruit with limb in too few views or too little of its rim; the two too close (one fruit)
+    or too far apart; or too little evidence over one sphere."""
     lo, hi = outline.diameter_range_m
     d = 2.0 * pair.radii
     if np.any(d <= lo * 1.001) or np.any(d >= hi * 0.999):
         return f"a diameter out of range ({d[0] * 1e3:.0f}, {d[1] * 1e3:.0f} mm)"
+    if diameter is not None and d.min() * config.sphere_bias < config.min_size_frac * diameter:
+        return f"a fruit too small for the tree's ({d.min() * 1e3:.0f} mm)"
     if min(pair.views) < config.min_views:
         return f"limb in too few views {pair.views}"
+    if min(pair.coverage) < config.min_coverage:
+        return f"too little of a rim is limb {pair.coverage}"
     if not config.min_sep <= pair.separation <= config.max_sep:
         return f"separation {pair.separation:.2f} of the radii's sum"
     if not pair.gain >= config.min_gain:
@@ -449,6 +483,23 @@ def accept_pair(pair: OutlinePair, outline: OutlineConfig, config: PairConfig) -
 
 
 # --- the cut -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PairSplit:
+    """A track found to hold two fruits, and the two tracks cut from it.
+
+    Attributes:
+        pair: the accepted two-sphere fit.
+        track: the track as associated.
+        fruits: one track per fruit of ``pair`` (its centre and radius the pair's): in each
+            keyframe the instance's piece on that fruit, or the whole instance where it holds
+            only that one.
+    """
+
+    pair: OutlinePair
+    track: FruitTrack
+    fruits: tuple[FruitTrack, FruitTrack]
+
+
 def split_pairs(
     views: Sequence[View],
     tracks: Sequence[FruitTrack],
@@ -456,17 +507,17 @@ def split_pairs(
     outline: OutlineConfig,
     config: PairConfig | None = None,
     diameter: float | None = None,
-) -> tuple[list[View], list[OutlinePair]]:
+) -> tuple[list[View], list[PairSplit]]:
     """The views with each candidate track that two fruits explain (:func:`fit_outline_pair`,
     accepted) cut between them: in each of its members, the pixels nearer the second fruit's
     projected disc (or in both discs and the second in front) become an instance of their own,
     appended to the view (the first fruit's keep the instance's index). ``tracks``: all tracks
     (the occluders of each candidate's outlines); ``diameter``: the fruits' typical diameter,
-    metres (:func:`fit_outline_pair`). Returns the new views and the accepted pairs."""
+    metres (:func:`fit_outline_pair`). Returns the new views and the splits, each with its two
+    fruits' tracks."""
     pc = config or PairConfig()
     insts = [list(v.instances) for v in views]
-    extra: list[list[CropInstance]] = [[] for _ in views]
-    pairs = []
+    splits = []
     for t in candidates:
         try:
             pair = fit_outline_pair(outline_observations(t, views, tracks), outline, pc, diameter)
@@ -476,21 +527,31 @@ def split_pairs(
         log.debug("track of %d views: pair %s", t.n_views, pair.reason or "accepted")
         if not pair.accepted:
             continue
-        pairs.append(pair)
+        members: tuple[list, list] = ([], [])
         for vi, k in t.members:
             made = _cut(views[vi], insts[vi][k], pair, pc)
-            if made is not None:
+            if isinstance(made, int):
+                members[made].append((vi, k))
+            elif made is not None:
                 insts[vi][k] = made[0]
-                extra[vi].append(made[1])
+                insts[vi].append(made[1])
+                members[0].append((vi, k))
+                members[1].append((vi, len(insts[vi]) - 1))
+        fruits = tuple(
+            FruitTrack(tuple(m), pair.centers[j].copy(), float(pair.radii[j]))
+            for j, m in enumerate(members)
+        )
+        splits.append(PairSplit(pair, t, fruits))
     out = [
-        View(v.name, v.cam_from_world, v.intrinsics, tuple(insts[i] + extra[i]))
-        for i, v in enumerate(views)
+        View(v.name, v.cam_from_world, v.intrinsics, tuple(insts[i])) for i, v in enumerate(views)
     ]
-    return out, pairs
+    return out, splits
 
 
 def _cut(view: View, inst, pair: OutlinePair, pc: PairConfig):
-    """The instance's two pieces, first fruit's then second's, or None to leave it whole."""
+    """The instance's two pieces (first fruit's, second's); or which fruit (0, 1) holds it
+    whole (the other's piece under ``min_area_px``); or None when a fruit is not in front of
+    the camera."""
     discs = [projected_disc(view, c, r) for c, r in zip(pair.centers, pair.radii, strict=True)]
     if any(d is None for d in discs):
         return None
@@ -505,7 +566,7 @@ def _cut(view: View, inst, pair: OutlinePair, pc: PairConfig):
     inside = [g <= pc.pad_px for g in gap]
     second = np.where(inside[0] & inside[1], front == 1, gap[1] < gap[0])
     if min(second.sum(), (~second).sum()) < pc.min_area_px:
-        return None
+        return int(second.sum() > (~second).sum())
     pieces = []
     for sel in (~second, second):
         m = np.zeros_like(crop)
