@@ -461,7 +461,8 @@ def main() -> None:
         choices=["field", "default"],
         default="field",
         help="with --realism field: the road's sizing options for field masks "
-        "(pomona.rgbd.sizing_config.field_sizing, the default here) or its defaults",
+        "(pomona.rgbd.sizing_config.field_sizing, the default here) or the ideal profile's "
+        "(SizingConfig's defaults)",
     )
     args = ap.parse_args()
     if args.realism == "field":
