@@ -29,7 +29,7 @@ focal length off: ``bench_video_scale.py`` compares the two):
   sizes; about 40 s more a 640x360 video);
 * ``paper RANSAC``: Apple3D's sizing: OpenCV SGBM dense points of the true masks fused over the
   keyframe pairs, multi-sphere RANSAC (3 mm inlier distance, 6 mm sampling, support = points per
-  fruit / 3) on the fused cloud (``pomona.video.dense``), spheres matched to the truth the same
+  fruit / 3) on the fused cloud (``pomona.video.paper_spheres``), spheres matched to the truth the same
   way; ``paper LSF``: the paper's least-squares sphere on the same cloud, one per fruit on the
   points of that fruit's instances (the fruits as the true-mask row associates them).
 
@@ -139,7 +139,11 @@ def paper_row(video: Path, res) -> tuple:
     fruits as the road associates them); scored like the road (the spheres carry no
     uncertainty, so no calibration figure). Returns the RANSAC and the LSF metrics, the
     seconds and the fused points."""
-    from pomona.video.dense import paper_lsq_spheres, paper_ransac_spheres, points_per_fruit
+    from pomona.video.paper_spheres import (
+        paper_lsq_spheres,
+        paper_ransac_spheres,
+        points_per_fruit,
+    )
 
     rec, kf = res.reconstruction, res.keyframes
     # res.instances are on the undistorted keyframes already.

@@ -20,16 +20,18 @@ from pomona.video.dense import (
     DenseView,
     FruitCloud,
     PairPoints,
-    PaperRansacConfig,
     dense_fruit_cloud,
     depth_range_from_points,
     fuse_points,
     masked_pair_points,
+    patchmatch_available,
+    select_pairs,
+)
+from pomona.video.paper_spheres import (
+    PaperRansacConfig,
     paper_lsq_spheres,
     paper_ransac_spheres,
-    patchmatch_available,
     points_per_fruit,
-    select_pairs,
 )
 
 # --- a textured plane -------------------------------------------------------------------------

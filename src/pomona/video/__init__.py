@@ -15,8 +15,9 @@ One module per stage, each with its own settings dataclass:
 * :mod:`pomona.video.outline`: a fruit's sphere from the viewing cones of its outlines;
 * :mod:`pomona.video.pairs`: two touching fruits merged into one track, two spheres fitted to its
   outlines jointly and its instances cut between them;
-* :mod:`pomona.video.dense`: masked dense points of the fruit surfaces and the paper's
-  multi-sphere RANSAC on them (the baseline).
+* :mod:`pomona.video.dense`: masked dense points of the fruit surfaces;
+* :mod:`pomona.video.paper_spheres`: the paper's multi-sphere RANSAC and least-squares spheres
+  on them (the baseline).
 
 :mod:`pomona.pipelines.video` composes them.
 """
