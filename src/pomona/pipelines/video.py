@@ -43,6 +43,7 @@ from pomona.video.associate import (
     associate,
     outline_observations,
     outline_parts,
+    projected_disc,
 )
 from pomona.video.ball import BallConfig, ball_scale, detect_ball, instances_without_ball
 from pomona.video.calibrate import MarkerCalibrationConfig, camera_from_markers
@@ -205,6 +206,19 @@ class VideoConfig:
             interpenetrate): the one seen in fewer keyframes (then the less certain) is dropped.
             On the benchmark's colour road 9 such pairs lay 0.04-0.49 apart, touching fruits
             0.77-0.88, and with true masks no pair closer than 0.9.
+        drop_pieces: a counted fruit each of whose instances lies inside the projected disc of
+            another counted fruit, in the association's sense (``containment`` of its pixels
+            within the disc widened by ``disc_pad``), is pieces of that fruit and is dropped
+            (:func:`drop_pieces`): the pixels inside a counted fruit's silhouette show that
+            fruit (one behind it is hidden there), so such a track shows nothing of its own
+            (a leaf cut the fruit's mask and the pieces formed a track of their own, fitted
+            anywhere along the rays: 1-5 true radii from the fruit, where ``duplicate_frac``
+            does not reach). Judged last, on all counted fruits; it only removes. On the
+            validation videos (seeds 1-4, ``benchmarks/DECISIONS.md``) it dropped 3 of the
+            colour road's 6 false fruits, 2 of the Mask R-CNN's 9 and 1 of the true masks' 2,
+            and no true fruit (a true fruit's least-inside instance had at most 0.69 of its
+            pixels in another's disc, against 0.8 needed): precision 0.940 -> 0.969, 0.919 ->
+            0.936, 0.983 -> 0.991, recall and sizes unchanged. False: off.
         circle_split: for a segmenter's masks, before association, each instance whose
             outline is one circle's rim and arcs of others beyond it cut into one instance
             per circle (:func:`pomona.video.resplit.split_by_circles`: touching fruits merged
@@ -309,6 +323,7 @@ class VideoConfig:
     snap_edges: bool | None = None
     mask_containment: float | None = None
     duplicate_frac: float = 0.6
+    drop_pieces: bool = True
     circle_split: CircleSplitConfig | None = field(default_factory=CircleSplitConfig)
     resplit: ResplitConfig | None = field(default_factory=ResplitConfig)
     pairs: PairConfig | None = None
@@ -991,12 +1006,72 @@ def drop_duplicates(
     return out, [tracks[k] for k in keep], len(records) - len(keep)
 
 
+def drop_pieces(
+    records: list[FruitRecord], tracks: list[FruitTrack], views: list[View], cfg: VideoConfig
+) -> tuple[list[FruitRecord], list[FruitTrack], int]:
+    """The records (and their tracks) less those each of whose instances lies inside the
+    projected disc of another counted fruit (:func:`inside_counted`, with the association's
+    containment and disc pad; ``cfg.drop_pieces``). The least seen, then the least certain
+    (relative diameter std), are judged first, against the fruits still counted, so of two
+    tracks of one fruit one stays (without ``views`` none is judged). The rest numbered again.
+    Returns them and how many were dropped."""
+    if not cfg.drop_pieces or len(records) < 2 or not views:
+        return list(records), list(tracks), 0
+    acfg = associate_config(cfg)
+    order = sorted(
+        range(len(records)),
+        key=lambda k: (records[k].views, -records[k].diameter_std / records[k].diameter),
+    )
+    alive = set(range(len(records)))
+    for k in order:
+        if inside_counted(tracks[k], views, [records[j] for j in alive if j != k], acfg):
+            alive.discard(k)
+    keep = sorted(alive)
+    out = [replace(records[k], id=n + 1, track=n + 1) for n, k in enumerate(keep)]
+    return out, [tracks[k] for k in keep], len(records) - len(keep)
+
+
+def inside_counted(
+    t: FruitTrack, views: list[View], others: list[FruitRecord], acfg: AssociateConfig
+) -> bool:
+    """Whether every instance of track ``t`` lies inside the projected disc of one of the
+    fruits ``others`` in its view, in the association's sense: at least ``acfg.containment``
+    of its pixels within the disc widened to ``acfg.disc_pad[0] * radius + acfg.disc_pad[1]``
+    pixels."""
+    for v, i in t.members:
+        px = _pixels(views[v].instances[i]).astype(float)
+        if not any(
+            _share_in_disc(px, views[v], r, acfg.disc_pad) >= acfg.containment for r in others
+        ):
+            return False
+    return True
+
+
+def _pixels(inst) -> np.ndarray:
+    """(N, 2) int ``(u, v)``: the pixels of instance ``inst``, from its box."""
+    x0, y0, x1, y1 = (int(b) for b in inst.box_xyxy)
+    u, v = np.meshgrid(np.arange(x0, x1), np.arange(y0, y1))
+    uv = np.stack([u.ravel(), v.ravel()], axis=1)
+    return uv[inst.covers(uv)]
+
+
+def _share_in_disc(px: np.ndarray, view: View, r: FruitRecord, pad) -> float:
+    """The share of the pixels ``px`` ((N, 2) u, v) within fruit ``r``'s projected disc in
+    ``view`` widened by ``pad``; 0 when the fruit is not wholly in front of the view."""
+    disc = projected_disc(view, r.center, 0.5 * r.diameter)
+    if disc is None:
+        return 0.0
+    reach = pad[0] * disc[1] + pad[1]
+    return float(np.mean(np.sum((px - disc[0]) ** 2, axis=1) <= reach * reach))
+
+
 def find_fruits(
     world, views, files, cloud, cfg: VideoConfig, metric: bool, progress=None, colors=None
 ):
     """Associate the views' instances, size the tracks, and (for a segmenter's masks, with
     ``cfg.resplit``) cut each sized fruit's instances to its projected outline and do both
-    again; a fruit found twice counted once. With ``colors`` (:func:`keyframe_colors`) the
+    again; a fruit found twice counted once, and last a track of a counted fruit's pieces not
+    at all (:func:`drop_pieces`). With ``colors`` (:func:`keyframe_colors`) the
     fruits so found are sized once more on the outlines snapped to the colour edges
     (:func:`snapped_sizes`; the cuts and the count are made on the masks' own outlines, whose
     sizes ``cfg.resplit`` and ``cfg.duplicate_frac`` were chosen on).
@@ -1042,6 +1117,8 @@ def find_fruits(
         records, kept, n_far = far_unsized(records, kept, views, tracks, cfg, metric, progress)
         n_out -= n_far
         log.info("%d fruit(s) counted that their outlines did not size", n_far)
+    records, kept, n_in = drop_pieces(records, kept, views, cfg)
+    log.info("%d track(s) of pieces of a counted fruit not counted", n_in)
     if cfg.masks_dir is None:
         records = size_outlier_doubt(records, cfg)
     if n_dup:
