@@ -231,7 +231,10 @@ class VideoConfig:
             (:func:`pomona.video.pairs.split_pairs`: two touching fruits merged into one mask in
             most keyframes); where the evidence takes two fruits, its instances are cut between
             them before the second association, which (with the normal sizing) finds and sizes
-            each from its own outlines. None (the default): off.
+            each from its own outlines. Off for given instance maps (no ``resplit`` pass).
+            On the validation videos (seeds 1-4, ``benchmarks/DECISIONS.md``) colour P / R
+            0.940 / 0.803 -> 0.941 / 0.821, diameter RMSE 9.88 -> 9.42 mm; Mask R-CNN 0.919 /
+            0.872 -> 0.920 / 0.889, 7.14 -> 6.87 mm. None: off.
         max_relative_std: a fruit whose diameter's standard uncertainty exceeds this share of
             the diameter is not counted as sized (reported among the unsized).
         spheroid_doubt: a counted fruit whose spheroid came out taller than wide (aspect above 1)
@@ -326,7 +329,7 @@ class VideoConfig:
     drop_pieces: bool = True
     circle_split: CircleSplitConfig | None = field(default_factory=CircleSplitConfig)
     resplit: ResplitConfig | None = field(default_factory=ResplitConfig)
-    pairs: PairConfig | None = None
+    pairs: PairConfig | None = field(default_factory=PairConfig)
     max_relative_std: float = 0.25
     spheroid_doubt: bool = True
     outlier_spreads: float | None = 1.0

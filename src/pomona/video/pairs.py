@@ -107,7 +107,7 @@ class PairConfig:
     min_area_px: int = 20
     size_sigma: float = 0.15
     min_coverage: float = 0.2
-    min_size_frac: float = 0.65
+    min_size_frac: float = 0.75
     sphere_bias: float = 1.07
 
     def __post_init__(self) -> None:
