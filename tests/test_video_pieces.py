@@ -130,3 +130,18 @@ def test_of_two_tracks_of_one_fruit_the_less_seen_goes_not_both():
     records = [_record(HOST, 2 * R, 3), _record(HOST + 1e-3, 2 * R, 5)]
     out, kept, n = drop_pieces(records, [again, host], views, VideoConfig())
     assert n == 1 and kept == [host] and out[0].views == 5
+
+
+def test_a_fruit_vouches_only_for_the_disc_its_size_is_sure_of():
+    """The host's disc is the one its diameter less its stated std projects: a piece at 0.8 of
+    the host's projected radius from its centre lies inside a well-sized host (std 5 %) and is
+    dropped, but not inside one sized with a std of 40 % (a merged pair sized too large holds
+    its true neighbour in its full disc), so it is kept."""
+    _, rho = projected_disc(_scene()[0], HOST, R)
+    views = _scene(piece_offset_px=(0.0, -0.8 * rho))
+    host, piece, _ = _tracks()
+    acfg = VideoConfig().associate
+    assert inside_counted(piece, views, [_record(HOST, 2 * R, 5, rel_std=0.05)], acfg)
+    assert not inside_counted(piece, views, [_record(HOST, 2 * R, 5, rel_std=0.4)], acfg)
+    doubtful = [_record(HOST, 2 * R, 5, rel_std=0.4), _record(HOST + 0.05, 0.05, 3)]
+    assert drop_pieces(doubtful, [host, piece], views, VideoConfig())[2] == 0

@@ -213,12 +213,18 @@ class VideoConfig:
             fruit (one behind it is hidden there), so such a track shows nothing of its own
             (a leaf cut the fruit's mask and the pieces formed a track of their own, fitted
             anywhere along the rays: 1-5 true radii from the fruit, where ``duplicate_frac``
-            does not reach). Judged last, on all counted fruits; it only removes. On the
+            does not reach). The silhouette is the one the fruit's diameter less its stated
+            std projects (with a segmenter's masks the std with ``outlier_spreads``' doubt):
+            a fruit sized too large vouches only for what its size is sure of (on seed 7's
+            1080p walk at every frame two merged fruits sized 113 +- 31 mm held a true 70 mm
+            neighbour in their full disc). Judged last, on all counted fruits; it only
+            removes. On the
             validation videos (seeds 1-4, ``benchmarks/DECISIONS.md``) it dropped 3 of the
-            colour road's 6 false fruits, 2 of the Mask R-CNN's 9 and 1 of the true masks' 2,
-            and no true fruit (a true fruit's least-inside instance had at most 0.69 of its
+            colour road's 6 false fruits, 1 of the Mask R-CNN's 9 and 1 of the true masks' 2,
+            and no true fruit (a true fruit's least-inside instance had at most 0.63 of its
             pixels in another's disc, against 0.8 needed): precision 0.940 -> 0.969, 0.919 ->
-            0.936, 0.983 -> 0.991, recall and sizes unchanged. False: off.
+            0.927, 0.983 -> 0.991, recall and sizes unchanged; on seed 7's 1080p walk 2 of
+            its 4 false fruits (P 0.862 -> 0.926, R unchanged). False: off.
         circle_split: for a segmenter's masks, before association, each instance whose
             outline is one circle's rim and arcs of others beyond it cut into one instance
             per circle (:func:`pomona.video.resplit.split_by_circles`: touching fruits merged
@@ -1014,20 +1020,22 @@ def drop_pieces(
 ) -> tuple[list[FruitRecord], list[FruitTrack], int]:
     """The records (and their tracks) less those each of whose instances lies inside the
     projected disc of another counted fruit (:func:`inside_counted`, with the association's
-    containment and disc pad; ``cfg.drop_pieces``). The least seen, then the least certain
+    containment and disc pad, each fruit's stated std with the outlier doubt of a segmenter's
+    masks, :func:`size_outlier_doubt`; ``cfg.drop_pieces``). The least seen, then the least certain
     (relative diameter std), are judged first, against the fruits still counted, so of two
     tracks of one fruit one stays (without ``views`` none is judged). The rest numbered again.
     Returns them and how many were dropped."""
     if not cfg.drop_pieces or len(records) < 2 or not views:
         return list(records), list(tracks), 0
     acfg = associate_config(cfg)
+    judged = size_outlier_doubt(records, cfg) if cfg.masks_dir is None else records
     order = sorted(
         range(len(records)),
         key=lambda k: (records[k].views, -records[k].diameter_std / records[k].diameter),
     )
     alive = set(range(len(records)))
     for k in order:
-        if inside_counted(tracks[k], views, [records[j] for j in alive if j != k], acfg):
+        if inside_counted(tracks[k], views, [judged[j] for j in alive if j != k], acfg):
             alive.discard(k)
     keep = sorted(alive)
     out = [replace(records[k], id=n + 1, track=n + 1) for n, k in enumerate(keep)]
@@ -1040,7 +1048,8 @@ def inside_counted(
     """Whether every instance of track ``t`` lies inside the projected disc of one of the
     fruits ``others`` in its view, in the association's sense: at least ``acfg.containment``
     of its pixels within the disc widened to ``acfg.disc_pad[0] * radius + acfg.disc_pad[1]``
-    pixels."""
+    pixels, the disc the fruit's diameter less its stated std (``diameter_std``) projects: the
+    silhouette its size vouches for."""
     for v, i in t.members:
         px = _pixels(views[v].instances[i]).astype(float)
         if not any(
@@ -1059,9 +1068,10 @@ def _pixels(inst) -> np.ndarray:
 
 
 def _share_in_disc(px: np.ndarray, view: View, r: FruitRecord, pad) -> float:
-    """The share of the pixels ``px`` ((N, 2) u, v) within fruit ``r``'s projected disc in
-    ``view`` widened by ``pad``; 0 when the fruit is not wholly in front of the view."""
-    disc = projected_disc(view, r.center, 0.5 * r.diameter)
+    """The share of the pixels ``px`` ((N, 2) u, v) within the projected disc of fruit ``r``
+    at its diameter less its stated std, in ``view``, widened by ``pad``; 0 when the fruit is
+    not wholly in front of the view."""
+    disc = projected_disc(view, r.center, 0.5 * max(r.diameter - r.diameter_std, 0.0))
     if disc is None:
         return 0.0
     reach = pad[0] * disc[1] + pad[1]
