@@ -92,6 +92,7 @@ def test_a_fruit_cut_by_a_leaf_is_not_split():
         obs = [OutlineObservation(c, K, mask=m) for c, m in zip(cams, masks, strict=True)]
         p = fit_outline_pair(obs, OUTLINE)
         assert not p.accepted and p.reason, p
+        assert p.gain < PairConfig().min_gain  # a second sphere explains nothing more
         assert abs(p.single[3] - R1) < 1e-3  # the one sphere is the fruit
     # Nor is a track cut whose pair is not accepted.
     views = [
@@ -108,6 +109,13 @@ def test_clear_errors():
         PairConfig(min_sep=1.5, max_sep=1.2)
     with pytest.raises(InputError, match="PairConfig"):
         PairConfig(min_views=0)
+    with pytest.raises(InputError, match="size_sigma > 0"):
+        PairConfig(size_sigma=0.0)
     cam = _cameras(1)[0]
+    obs = [OutlineObservation(cam, K, mask=_render(cam, PAIR))]
     with pytest.raises(FitError, match="view"):
-        fit_outline_pair([OutlineObservation(cam, K, mask=_render(cam, PAIR))], OUTLINE)
+        fit_outline_pair(obs, OUTLINE)
+    with pytest.raises(InputError, match="typical diameter must be positive"):
+        fit_outline_pair(obs, OUTLINE, diameter=0.0)
+    with pytest.raises(InputError, match="typical diameter must be positive"):
+        split_pairs([], [], [], OUTLINE, diameter=float("nan"))

@@ -23,9 +23,9 @@ Starts: the one sphere, and the second fruit where the cracks it leaves outside 
 centroid rays triangulated), or either side of it along directions across the mean view.
 
 :func:`split_pairs` then cuts each accepted track's instances between its two fruits (each
-pixel to the nearer projected fruit; where both discs hold it, to the one in front), so that
-the association and the normal sizing find and size each fruit from its own outlines: the pair
-fit decides the cut, not the sizes.
+pixel to the nearer projected fruit; where both discs hold it, to the one in front) and makes
+one track per fruit, which the normal sizing sizes from its own piece's outlines
+(:func:`pomona.pipelines.video.pair_fruits`): the pair fit decides the cut, not the sizes.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -119,6 +119,8 @@ class PairConfig:
             )
         if self.start_rounds < 1 or self.rounds < 1:
             raise InputError("PairConfig: start_rounds and rounds must be >= 1")
+        if not (self.size_sigma > 0 and self.sphere_bias > 0 and self.pad_px >= 0):
+            raise InputError("PairConfig: need size_sigma > 0, sphere_bias > 0 and pad_px >= 0")
 
 
 @dataclass(frozen=True)
@@ -416,9 +418,11 @@ def fit_outline_pair(
         :class:`OutlinePair`, ``accepted`` or not with its ``reason``.
 
     Raises:
+        InputError: a ``diameter`` that is not a positive number.
         FitError: too few views with an outline, or the views give no baseline.
     """
     cfg, pc = outline or OutlineConfig(), config or PairConfig()
+    _check_diameter(diameter)
     data = outline_data(observations, pc.min_view_px)
     sphere = SphereModel(cfg.diameter_range_m, 1.0, 0.0)
     r_prior = None if diameter is None else 0.5 * diameter / pc.sphere_bias
@@ -455,7 +459,14 @@ def fit_outline_pair(
         coverage=(cover[0], cover[1]),
     )
     reason = accept_pair(found, cfg, pc, diameter)
-    return OutlinePair(**{**found.__dict__, "accepted": not reason, "reason": reason})
+    return replace(found, accepted=not reason, reason=reason)
+
+
+def _check_diameter(diameter: float | None) -> None:
+    if diameter is not None and not (math.isfinite(diameter) and diameter > 0):
+        raise InputError(
+            f"pair fit: the typical diameter must be positive metres or None, got {diameter}"
+        )
 
 
 def accept_pair(
@@ -513,9 +524,10 @@ def split_pairs(
     projected disc (or in both discs and the second in front) become an instance of their own,
     appended to the view (the first fruit's keep the instance's index). ``tracks``: all tracks
     (the occluders of each candidate's outlines); ``diameter``: the fruits' typical diameter,
-    metres (:func:`fit_outline_pair`). Returns the new views and the splits, each with its two
-    fruits' tracks."""
+    metres (:func:`fit_outline_pair`; InputError unless positive). Returns the new views and
+    the splits, each with its two fruits' tracks."""
     pc = config or PairConfig()
+    _check_diameter(diameter)
     insts = [list(v.instances) for v in views]
     splits = []
     for t in candidates:
@@ -542,10 +554,7 @@ def split_pairs(
             for j, m in enumerate(members)
         )
         splits.append(PairSplit(pair, t, fruits))
-    out = [
-        View(v.name, v.cam_from_world, v.intrinsics, tuple(insts[i])) for i, v in enumerate(views)
-    ]
-    return out, splits
+    return [replace(v, instances=tuple(insts[i])) for i, v in enumerate(views)], splits
 
 
 def _cut(view: View, inst, pair: OutlinePair, pc: PairConfig):
