@@ -86,6 +86,28 @@ def test_two_touching_fruits_merged_in_every_view_are_two():
     assert one.diameter_std > 0.25 * one.diameter or abs(one.diameter - 2 * R1) > 5e-3
 
 
+def test_a_split_tracks_fragment_goes_to_the_fruit_it_lies_on():
+    """A piece of the second fruit cut off its merged mask (a leaf's stalk across it) in one
+    view, the track's fragment there: it joins that fruit's track, not the other's nor none."""
+    cams = _cameras()
+    views = []
+    yy, xx = np.mgrid[: K.height, : K.width]
+    for k, cfw in enumerate(cams):
+        merged = _render(cfw, PAIR)
+        if k != 5:
+            views.append(View(f"v{k}", cfw, K, (CropInstance.from_mask(merged, 0.9),)))
+            continue
+        frag = merged & ((xx - 136) ** 2 + (yy - 87) ** 2 <= 16)  # fruit 2's disc: (132, 87)
+        parts = (CropInstance.from_mask(m, 0.9) for m in (merged & ~frag, frag))
+        views.append(View(f"v{k}", cfw, K, tuple(parts)))
+    track = FruitTrack(tuple((k, 0) for k in range(len(cams))), np.zeros(3), 0.07, ((5, 1),))
+    _, splits = split_pairs(views, [track], [track], OUTLINE, PairConfig())
+    assert len(splits) == 1
+    second = int(np.argmax(splits[0].pair.centers[:, 0]))
+    fruits = splits[0].fruits
+    assert fruits[second].fragments == ((5, 1),) and fruits[1 - second].fragments == ()
+
+
 def test_a_fruit_cut_by_a_leaf_is_not_split():
     cams = _cameras()
     for masks in ([_leaf_cut(c) for c in cams], [_render(c, PAIR[:1]) for c in cams]):

@@ -503,7 +503,7 @@ class PairSplit:
         track: the track as associated.
         fruits: one track per fruit of ``pair`` (its centre and radius the pair's): in each
             keyframe the instance's piece on that fruit, or the whole instance where it holds
-            only that one.
+            only that one; the track's fragments each to the fruit that holds most of it.
     """
 
     pair: OutlinePair
@@ -539,31 +539,48 @@ def split_pairs(
         log.debug("track of %d views: pair %s", t.n_views, pair.reason or "accepted")
         if not pair.accepted:
             continue
-        members: tuple[list, list] = ([], [])
-        for vi, k in t.members:
-            made = _cut(views[vi], insts[vi][k], pair, pc)
-            if isinstance(made, int):
-                members[made].append((vi, k))
-            elif made is not None:
-                insts[vi][k] = made[0]
-                insts[vi].append(made[1])
-                members[0].append((vi, k))
-                members[1].append((vi, len(insts[vi]) - 1))
-        fruits = tuple(
-            FruitTrack(tuple(m), pair.centers[j].copy(), float(pair.radii[j]))
-            for j, m in enumerate(members)
-        )
+        fruits = _split_track(t, views, insts, pair, pc)
         splits.append(PairSplit(pair, t, fruits))
     return [replace(v, instances=tuple(insts[i])) for i, v in enumerate(views)], splits
 
 
-def _cut(view: View, inst, pair: OutlinePair, pc: PairConfig):
+def _split_track(
+    t: FruitTrack, views: Sequence[View], insts: list[list], pair: OutlinePair, pc: PairConfig
+) -> tuple[FruitTrack, FruitTrack]:
+    """The two fruits' tracks of track ``t``: each member cut (:func:`_cut`; the second
+    pieces appended to ``insts``, the views' instance lists), and each fragment given whole to
+    the fruit that holds most of it (or to the other where that one has no member in its
+    view)."""
+    members: tuple[list, list] = ([], [])
+    for vi, k in t.members:
+        made = _cut(views[vi], insts[vi][k], pair, pc)
+        if isinstance(made, int):
+            members[made].append((vi, k))
+        elif made is not None:
+            insts[vi][k] = made[0]
+            insts[vi].append(made[1])
+            members[0].append((vi, k))
+            members[1].append((vi, len(insts[vi]) - 1))
+    frags: tuple[list, list] = ([], [])
+    for vi, k in t.fragments:
+        side = _cut(views[vi], insts[vi][k], pair, pc, whole=True)
+        has = [any(v == vi for v, _ in m) for m in members]
+        if side is not None and (has[side] or has[1 - side]):
+            frags[side if has[side] else 1 - side].append((vi, k))
+    return tuple(
+        FruitTrack(tuple(members[j]), pair.centers[j].copy(), float(pair.radii[j]), tuple(frags[j]))
+        for j in (0, 1)
+    )
+
+
+def _cut(view: View, inst, pair: OutlinePair, pc: PairConfig, whole: bool = False):
     """The instance's two pieces (first fruit's, second's); or which fruit (0, 1) holds it
-    whole (the other's piece under ``min_area_px``); or None when a fruit is not in front of
-    the camera."""
+    whole: the other's piece is under ``min_area_px``, or ``whole`` is asked for (the fruit
+    with more of its pixels), or the other fruit is not wholly in front of the camera; None
+    when neither is."""
     discs = [projected_disc(view, c, r) for c, r in zip(pair.centers, pair.radii, strict=True)]
-    if any(d is None for d in discs):
-        return None
+    if discs[0] is None or discs[1] is None:
+        return None if discs[0] is None and discs[1] is None else int(discs[0] is None)
     if isinstance(inst, CropInstance):
         crop, (y0, x0), shape = inst.crop, inst.origin, inst.shape
     else:
@@ -574,8 +591,9 @@ def _cut(view: View, inst, pair: OutlinePair, pc: PairConfig):
     front = int(np.argmin([(R @ c + t)[2] for c in pair.centers]))
     inside = [g <= pc.pad_px for g in gap]
     second = np.where(inside[0] & inside[1], front == 1, gap[1] < gap[0])
-    if min(second.sum(), (~second).sum()) < pc.min_area_px:
-        return int(second.sum() > (~second).sum())
+    n2 = int(second.sum())
+    if whole or min(n2, len(second) - n2) < pc.min_area_px:
+        return int(n2 > len(second) - n2)
     pieces = []
     for sel in (~second, second):
         m = np.zeros_like(crop)
