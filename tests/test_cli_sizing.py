@@ -118,3 +118,4 @@ def test_the_command_lines_offer_the_profiles_the_road_has():
     for cmd in ("rgbd", "batch"):
         args = build_parser().parse_args([cmd, "x", "--out", "o", "--sizing", "field"])
         assert args.sizing == "field"
+        assert build_parser().parse_args([cmd, "x", "--out", "o"]).sizing == "auto"

@@ -111,8 +111,9 @@ def _road_options(p) -> None:
         help="the sizing profile: auto (default) is ideal for pomona's simulated ideal-sensor "
         "frames (a truth.json of 'pomona synth' beside them) and field for any other; ideal for "
         "masks that follow the fruit's colour edge and fruit hanging stem up, as on the "
-        "simulator's renders; field for a real sensor's frames: the mask's edge searched on both sides for the colour edge, the outline's rim "
-        "by consensus (leaf bits, missed shaded sides left out), the diameter as the outline's "
+        "simulator's renders; field for a real sensor's frames: the mask's edge searched on "
+        "both sides for the colour edge, the outline's rim by consensus (leaf bits, missed "
+        "shaded sides left out), the diameter as the outline's "
         "largest width (fruit at any angle) with the doubt between a tall and a flat fruit in "
         "its uncertainty, and a track's views taken as sharing more of their errors (its fused "
         "uncertainty wider); see README",

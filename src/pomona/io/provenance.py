@@ -23,15 +23,13 @@ def _truth_beside(path: Path) -> Path | None:
     """The ``truth.json`` that would describe ``path``: in a folder itself, beside a recording
     file, or in the sequence folder above a frame's ``color/`` or ``depth/`` image."""
     if path.is_dir():
-        places = [path]
+        place = path
     elif path.parent.name in ("color", "depth"):
-        places = [path.parent.parent]
+        place = path.parent.parent
     else:
-        places = [path.parent]
-    for place in places:
-        if (place / "truth.json").is_file():
-            return place / "truth.json"
-    return None
+        place = path.parent
+    truth = place / "truth.json"
+    return truth if truth.is_file() else None
 
 
 def simulated_realism(path: str | Path) -> str | None:
