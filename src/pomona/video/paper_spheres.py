@@ -55,7 +55,8 @@ class PaperRansacConfig:
             raise InputError("PaperRansacConfig: distances must be positive metres")
         if not 0 < self.support_fraction <= 1:
             raise InputError(
-                f"PaperRansacConfig: support_fraction must lie in (0, 1], got {self.support_fraction}"
+                "PaperRansacConfig: support_fraction must lie in (0, 1], got "
+                f"{self.support_fraction}"
             )
         if self.component_link_m is not None and not self.component_link_m > 0:
             raise InputError("PaperRansacConfig: component_link_m must be > 0 or None")
