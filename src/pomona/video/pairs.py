@@ -71,7 +71,9 @@ class PairConfig:
             digitised outline share their error).
         min_views: fewest views in which each fruit is the nearer cone of ``min_view_px`` limb
             cracks.
-        min_view_px: fewest limb cracks for a view to support a fruit.
+        min_view_px: fewest limb cracks for a view to support a fruit (and fewest outline
+            cracks for a view to be fitted at all, or cracks outside the one sphere for it to
+            place the second fruit's start).
         min_sep: least distance of the two centres over the sum of their radii.
         max_sep: most distance of the two centres over the sum of their radii (two fruits
             merged into one mask touch).
@@ -350,15 +352,18 @@ def _across(data: OutlineData, c: np.ndarray, n: int) -> np.ndarray:
     return np.cos(ang)[:, None] * a + np.sin(ang)[:, None] * b
 
 
-def _outside_start(single: np.ndarray, data: OutlineData, cfg: OutlineConfig, sigma: float):
-    """A second sphere where the cracks the one sphere leaves outside lie: each view's centroid
-    ray of them, triangulated, pushed out to a radius's depth; None with too few."""
+def _outside_start(single: np.ndarray, data: OutlineData, cfg: OutlineConfig, sigma, min_px):
+    """A second sphere where the cracks the one sphere leaves outside lie: the centroid rays
+    of each view's (with ``min_px`` of them or more) triangulated, and the second centre put
+    on the line from the one sphere's centre through that point, at least 1.6 of its radius
+    away (two touching fruits' centres lie about two radii apart), with its radius; None with
+    fewer than two such views."""
     e = SphereModel((1e-6, 1e6), 1.0, 0.0).outline(single, data, False)[0]
     out = e > max(cfg.limb_k * sigma, cfg.outside_px)
     dirs, eyes = [], []
     for i in range(data.n_views):
         k = out & (data.view_of == i)
-        if k.sum() >= 6:
+        if k.sum() >= min_px:
             d = data.rays[k].mean(axis=0)
             dirs.append(d / np.linalg.norm(d))
             eyes.append(data.view_eyes[i])
@@ -383,7 +388,7 @@ def _starts(single, enclosing, data: OutlineData, cfg: OutlineConfig, pc: PairCo
     side of its centre, and two of 0.55 the enclosing cones' sphere's either side of its."""
     c, r = single[:3], single[3]
     out = []
-    guided = _outside_start(single, data, cfg, sigma)
+    guided = _outside_start(single, data, cfg, sigma, pc.min_view_px)
     if guided is not None:
         out.append(guided)
     ce, re = enclosing[:3], enclosing[3]
