@@ -96,20 +96,22 @@ def test_the_host_disc_is_the_counted_fruits_own_not_the_piece_tracks():
     is kept, and so is the host when the piece is the only other fruit (the host's silhouette
     does not lie in the piece's small disc)."""
     views = _scene()
-    host, piece, _ = _tracks()
+    host, piece, side = _tracks()
     acfg = VideoConfig().associate
     piece_rec = _record(HOST + np.array([0.0, 0.0, 0.05]), 0.05, 3)
     host_rec = _record(HOST, 2 * R, 5)
     assert inside_counted(piece, views, [host_rec], acfg)
     assert not inside_counted(piece, views, [], acfg)
     assert not inside_counted(host, views, [piece_rec], acfg)
-    assert drop_pieces([host_rec], [host], views, VideoConfig())[1:] == ([host], 0)
+    assert not inside_counted(FruitTrack((), HOST, R), views, [host_rec], acfg)
+    records = [host_rec, _record(SIDE, 2 * R, 3)]
+    assert drop_pieces(records, [host, side], views, VideoConfig())[1:] == ([host, side], 0)
 
 
 def test_a_piece_half_outside_the_disc_is_kept():
     """At the association's containment (0.8 for a segmenter's masks): a blob whose centre lies
-    on the widened disc's rim has about half its pixels inside, so the track is kept; one well
-    inside is dropped."""
+    on the widened disc's rim has about a third of its pixels inside (the rim curves away), so
+    the track is kept; one well inside is dropped."""
     views = _scene()
     _, piece, _ = _tracks()
     rho = projected_disc(views[0], HOST, R)[1]
