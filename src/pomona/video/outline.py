@@ -73,7 +73,12 @@ __all__ = [
     "OutlineObservation",
     "OutlineSphere",
     "fit_outline_sphere",
+    "levenberg_marquardt",
+    "limb_coverage",
+    "limb_sigma",
+    "limb_weights",
     "mask_outline",
+    "stacked_views",
 ]
 
 _QUANT_PX = 1.0 / math.sqrt(12.0)
@@ -437,7 +442,10 @@ def _view_rays(obs: OutlineObservation, i: int, border_px: float, edges=None):
     return (d / n[:, None]) @ R, scale, -R.T @ t, R
 
 
-def _make_data(views: list, pts, psig) -> OutlineData:
+def stacked_views(views: list, pts, psig) -> OutlineData:
+    """The views' outline rays (each ``(rays (N, 3), pixels per radian (N,), eye (3,), R (3,
+    3))``) with the fruit's points ``pts`` ((M, 3) metres or None) and their sigmas ``psig``
+    as one :class:`~pomona.video.cones.OutlineData`."""
     return OutlineData(
         rays=np.concatenate([v[0] for v in views]),
         eyes=np.concatenate([np.broadcast_to(v[2], (len(v[0]), 3)) for v in views]),
@@ -467,7 +475,7 @@ def _check_points(points, point_sigma):
 
 
 # --- robust least squares ------------------------------------------------------------------------
-def _limb_weights(e: np.ndarray, scale: float, cfg: OutlineConfig) -> np.ndarray:
+def limb_weights(e: np.ndarray, scale: float, cfg: OutlineConfig) -> np.ndarray:
     """Weights of outline residuals ``e`` (pixels): 0 more than ``limb_k * scale`` inside (not
     the limb), Huber beyond ``max(limb_k * scale, outside_px)`` outside, 1 between; 0 beyond
     ``max(limb_k * scale, bleed_px)`` outside when ``bleed_px`` is set."""
@@ -481,7 +489,9 @@ def _limb_weights(e: np.ndarray, scale: float, cfg: OutlineConfig) -> np.ndarray
     return w
 
 
-def _robust_sigma(e: np.ndarray, w: np.ndarray) -> float:
+def limb_sigma(e: np.ndarray, w: np.ndarray) -> float:
+    """The robust sigma (pixels) of the outline residuals ``e`` the weights ``w`` keep as limb,
+    about zero, at least the pixel grid's quantisation (the grid's alone when none is kept)."""
     limb = e[w > 0]
     if limb.size == 0:
         return _QUANT_PX
@@ -511,7 +521,7 @@ def _stacked(model, x, data: OutlineData, w, sigma: float, w_p, jac: bool = True
     return np.concatenate(fs), (np.concatenate(Js) if jac else None)
 
 
-def _levenberg_marquardt(fun_jac, x, lower, upper, x_scale, max_iter: int = 20) -> np.ndarray:
+def levenberg_marquardt(fun_jac, x, lower, upper, x_scale, max_iter: int = 20) -> np.ndarray:
     """Minimise ``|f(x)|^2`` by damped Gauss-Newton steps kept within the bounds;
     ``fun_jac(x, jac)`` gives ``(f, J)`` (J None unless ``jac``): a trial step's Jacobian is
     only taken once the step is accepted and another step follows."""
@@ -559,11 +569,11 @@ def _irls(
     for it in range(cfg.iterations if rounds is None else rounds):
         e = model.outline(x, data, jac=False)[0]
         scale = max(start_scale * 0.5**it, cfg.loss_scale_px)
-        sigma = _robust_sigma(e, _limb_weights(e, scale, cfg))
+        sigma = limb_sigma(e, limb_weights(e, scale, cfg))
         scale = max(scale, sigma)
-        w = _limb_weights(e, scale, cfg)
+        w = limb_weights(e, scale, cfg)
         w_p = _point_weights(model, x, data, cfg)
-        xn = _levenberg_marquardt(
+        xn = levenberg_marquardt(
             lambda p, jac, w=w, s=sigma, wp=w_p: _stacked(model, p, data, w, s, wp, jac),
             x,
             model.lower,
@@ -577,8 +587,8 @@ def _irls(
         if stable and step < 1e-3 and scale <= max(cfg.loss_scale_px, sigma) * 1.0001:
             break
     e = model.outline(x, data, jac=False)[0]
-    w = _limb_weights(e, max(cfg.loss_scale_px, _robust_sigma(e, w_prev)), cfg)
-    return x, w, _robust_sigma(e, w)
+    w = limb_weights(e, max(cfg.loss_scale_px, limb_sigma(e, w_prev)), cfg)
+    return x, w, limb_sigma(e, w)
 
 
 def _robust_cost(model, x, data: OutlineData, sigma: float, cfg: OutlineConfig) -> float:
@@ -667,7 +677,7 @@ def fit_outline_sphere(
             f"outline sphere: only {len(keep)} view(s) have {cfg.min_view_px}+ outline pixels"
         )
     pts, psig = _check_points(points, point_sigma)
-    data = _make_data([views[i] for i in keep], pts, psig)
+    data = stacked_views([views[i] for i in keep], pts, psig)
     fit = _fit_views(data, views, keep, pts, psig, cfg, up)
     limit = None if cfg.refit_misfit is None else cfg.refit_misfit * cfg.misfit_ref_px
     if fit.model != "spheroid" or limit is None or fit.misfit_px <= limit:
@@ -688,7 +698,7 @@ def _fit_views(data: OutlineData, views, keep, pts, psig, cfg: OutlineConfig, up
     spread = _spread_views(data, cfg.fit_views)
     if spread is not None:
         try:
-            sub = _make_data([views[keep[i]] for i in spread], pts, psig)
+            sub = stacked_views([views[keep[i]] for i in spread], pts, psig)
             best, r_sphere = _fit_modes(sub, cfg, up)
             model, x, _, sigma, mode_std = best
             x, w, sigma = _irls(model, x, data, cfg, max(sigma, cfg.loss_scale_px))
@@ -823,7 +833,7 @@ def _within_view_rms(e: np.ndarray, view_of: np.ndarray) -> float:
     return float(robust_sigma_about(dev, 0.0))
 
 
-def _limb_coverage(counts: np.ndarray, c: np.ndarray, r: float, data: OutlineData) -> float:
+def limb_coverage(counts: np.ndarray, c: np.ndarray, r: float, data: OutlineData) -> float:
     """Mean over views of limb cracks over those of a whole digitised outline (a circle of
     radius ``rho`` pixels has about ``8 rho`` cracks)."""
     D = np.linalg.norm(c - data.view_eyes, axis=1)
@@ -857,7 +867,7 @@ def _result(
     limb = w > 0
     counts = np.bincount(data.view_of[limb], minlength=data.n_views)
     used = tuple(keep[i] for i in range(data.n_views) if counts[i] >= cfg.min_view_px)
-    coverage = _limb_coverage(counts, x[:3], sphere_radius, data)
+    coverage = limb_coverage(counts, x[:3], sphere_radius, data)
     misfit = _within_view_rms(e[limb], data.view_of[limb])
     fit_cov = _covariance(model, x, data, w, sigma, cfg)
     cov = _stated_covariance(model, x, fit_cov, radius, coverage, misfit, mode_std, cfg)

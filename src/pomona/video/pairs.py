@@ -38,11 +38,19 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from pomona.errors import FitError, InputError
-from pomona.stats import robust_sigma_about
 from pomona.video.associate import FruitTrack, View, outline_observations, projected_disc
 from pomona.video.cones import OutlineData, SphereModel, initial_sphere, ray_normal_equations
 from pomona.video.crops import CropInstance
-from pomona.video.outline import OutlineConfig, OutlineObservation, mask_outline
+from pomona.video.outline import (
+    OutlineConfig,
+    OutlineObservation,
+    levenberg_marquardt,
+    limb_coverage,
+    limb_sigma,
+    limb_weights,
+    mask_outline,
+    stacked_views,
+)
 
 log = logging.getLogger(__name__)
 
@@ -54,8 +62,6 @@ __all__ = [
     "fit_outline_pair",
     "split_pairs",
 ]
-
-_QUANT_PX = 1.0 / math.sqrt(12.0)
 
 
 @dataclass(frozen=True)
@@ -179,16 +185,7 @@ def outline_data(observations: Sequence[OutlineObservation], min_px: int) -> Out
     views = [v for v in views if len(v[0]) >= min_px]
     if len(views) < 2:
         raise FitError(f"outline pair: only {len(views)} view(s) have {min_px}+ outline pixels")
-    return OutlineData(
-        rays=np.concatenate([v[0] for v in views]),
-        eyes=np.concatenate([np.broadcast_to(v[2], (len(v[0]), 3)) for v in views]),
-        scale=np.concatenate([v[1] for v in views]),
-        view_of=np.concatenate([np.full(len(v[0]), i) for i, v in enumerate(views)]),
-        view_eyes=np.array([v[2] for v in views]),
-        view_rot=np.array([v[3] for v in views]),
-        points=None,
-        point_sigma=None,
-    )
+    return stacked_views(views, None, None)
 
 
 # --- models --------------------------------------------------------------------------------------
@@ -248,24 +245,6 @@ class _Pair:
         return (e2 < e1).astype(int)
 
 
-def _limb_weights(e: np.ndarray, scale: float, cfg: OutlineConfig) -> np.ndarray:
-    """As the outline fit's: 0 far inside (occlusion) and beyond the bleed cut outside, Huber
-    beyond ``outside_px``, 1 on the limb."""
-    w = np.ones_like(e)
-    w[e < -cfg.limb_k * scale] = 0.0
-    t = max(cfg.limb_k * scale, cfg.outside_px)
-    out = e > t
-    w[out] = t / e[out]
-    if cfg.bleed_px is not None:
-        w[e > max(cfg.limb_k * scale, cfg.bleed_px)] = 0.0
-    return w
-
-
-def _sigma(e: np.ndarray, w: np.ndarray) -> float:
-    limb = e[w > 0]
-    return _QUANT_PX if limb.size == 0 else max(float(robust_sigma_about(limb, 0.0)), _QUANT_PX)
-
-
 def _irls(model, x0, data: OutlineData, cfg: OutlineConfig, start: float, rounds: int):
     """Reweighted least squares with the limb classification annealed from ``start`` pixels;
     returns the solution, the weights and the robust sigma."""
@@ -274,8 +253,8 @@ def _irls(model, x0, data: OutlineData, cfg: OutlineConfig, start: float, rounds
     for it in range(rounds):
         e = model.outline(x, data, False)[0]
         scale = max(start * 0.5**it, cfg.loss_scale_px)
-        scale = max(scale, _sigma(e, _limb_weights(e, scale, cfg)))
-        w = _limb_weights(e, scale, cfg)
+        scale = max(scale, limb_sigma(e, limb_weights(e, scale, cfg)))
+        w = limb_weights(e, scale, cfg)
         sw = np.sqrt(w) / scale
         if not np.any(w > 0):
             break
@@ -287,9 +266,9 @@ def _irls(model, x0, data: OutlineData, cfg: OutlineConfig, start: float, rounds
         if stable and step < 1e-3 and scale <= cfg.loss_scale_px * 1.0001:
             break
     e = model.outline(x, data, False)[0]
-    w = _limb_weights(e, cfg.loss_scale_px, cfg)
-    sigma = _sigma(e, w)
-    return x, _limb_weights(e, max(cfg.loss_scale_px, sigma), cfg), sigma
+    w = limb_weights(e, cfg.loss_scale_px, cfg)
+    sigma = limb_sigma(e, w)
+    return x, limb_weights(e, max(cfg.loss_scale_px, sigma), cfg), sigma
 
 
 def _damped_gauss_newton(model, data: OutlineData, sw: np.ndarray, x, max_iter: int = 20):
@@ -301,38 +280,7 @@ def _damped_gauss_newton(model, data: OutlineData, sw: np.ndarray, x, max_iter: 
         f = np.concatenate([e * sw, ep])
         return f, (np.vstack([J * sw[:, None], Jp]) if jac else None)
 
-    f, J = fun(x, True)
-    cost, lam = float(f @ f), 1e-3
-    for it in range(max_iter):
-        A, g = J.T @ J, J.T @ f
-        D = np.diag(np.maximum(np.diag(A), 1e-12))
-        while True:
-            try:
-                dx = np.linalg.solve(A + lam * D, -g)
-            except np.linalg.LinAlgError:
-                return x
-            xn = np.clip(x + dx, model.lower, model.upper)
-            fn = fun(xn, False)[0]
-            cn = float(fn @ fn)
-            if cn <= cost:
-                break
-            lam *= 4.0
-            if lam > 1e8:
-                return x
-        small = np.abs((xn - x) / model.x_scale).max() < 1e-6 or cost - cn <= 1e-10 * cost
-        x, f, cost, lam = xn, fn, cn, max(lam / 3.0, 1e-9)
-        if small or it == max_iter - 1:
-            return x
-        J = fun(x, True)[1]
-    return x
-
-
-def _coverage(counts: np.ndarray, c: np.ndarray, r: float, data: OutlineData) -> float:
-    """Mean over views of ``counts`` (limb cracks per view) over a whole digitised rim's."""
-    dist = np.linalg.norm(c - data.view_eyes, axis=1)
-    f = np.array([np.median(data.scale[data.view_of == i]) for i in range(data.n_views)])
-    rho = f * np.arcsin(np.clip(r / dist, 0.0, 1.0))
-    return float(np.mean(np.clip(counts / np.maximum(8.0 * rho, 1.0), 0.0, 1.0)))
+    return levenberg_marquardt(fun, x, model.lower, model.upper, model.x_scale, max_iter)
 
 
 def _cost(e: np.ndarray, sigma: float, k: float) -> float:
@@ -453,7 +401,7 @@ def fit_outline_pair(
     for j in (0, 1):
         counts = np.bincount(data.view_of[(w > 0) & (near == j)], minlength=data.n_views)
         views.append(int(np.sum(counts >= pc.min_view_px)))
-        cover.append(_coverage(counts, x[4 * j : 4 * j + 3], x[4 * j + 3], data))
+        cover.append(limb_coverage(counts, x[4 * j : 4 * j + 3], x[4 * j + 3], data))
     found = OutlinePair(
         centers=np.array([x[:3], x[4:7]]),
         radii=np.array([x[3], x[7]]),
