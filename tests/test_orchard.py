@@ -125,7 +125,7 @@ def test_tree_folder_is_a_bare_sequence(orchard):
         "color", "depth", "intrinsics.json", "truth.json"
     ]  # fmt: skip
     truth = json.loads((tree / "truth.json").read_text())
-    assert "realism" not in truth and len(truth["frames"]) == SPEC.frames
+    assert truth["realism"] == {"level": "ideal"} and len(truth["frames"]) == SPEC.frames
     assert set(truth["frames"][0]) == {
         "name", "world_from_cam", "touching_pairs", "overlapping_pairs", "fruits"
     }  # fmt: skip

@@ -93,7 +93,7 @@ class RGBDDatasetSpec:
         apple_diameter_m: (min, max) of the apples' true diameters, metres.
         labels: ``False`` writes a bare sequence (the orchard's trees,
             :func:`pomona.synth.orchard.write_tree`): no ``instances/`` nor
-            ``annotations.json``, no ``realism`` in ``truth.json``, and each frame's entry only
+            ``annotations.json``, and each frame's entry in ``truth.json`` only
             its ``name``, ``world_from_cam`` and :func:`frame_truth_json` (its fruits without
             ``sphere_equivalent_diameter_mm``).
     """
@@ -303,8 +303,7 @@ def write_rgbd_dataset(out_dir: str | Path, spec: RGBDDatasetSpec) -> dict:
     doc = truth_document(
         "pomona-synth-rgbd", spec.seed, sensor.name, light.name, intr, scene, frames
     )
-    if spec.labels:
-        doc["realism"] = _realism_json(spec, realism, seq)
+    doc["realism"] = _realism_json(spec, realism, seq)
     write_json_atomic(out / "truth.json", doc)
     return doc
 
