@@ -163,7 +163,7 @@ class VideoConfig:
             pass).
             On the validation videos (seeds 1-4, ``benchmarks/DECISIONS.md``) colour P / R
             0.969 / 0.803 -> 0.970 / 0.821, diameter RMSE 9.88 -> 9.42 mm; Mask R-CNN 0.927 /
-            0.872 -> 0.937 / 0.889, 7.14 -> 6.87 mm; the true masks' unchanged. None: off.
+            0.872 -> 0.937 / 0.889, 7.14 -> 6.90 mm (8aae3a8); the true masks' unchanged. None: off.
         max_relative_std: a fruit whose diameter's standard uncertainty exceeds this share of
             the diameter is not counted as sized (reported among the unsized).
         spheroid_doubt: a counted fruit whose spheroid came out taller than wide (aspect above 1)
