@@ -892,12 +892,14 @@ def pair_fruits(views, tracks, records, kept, sized, n_out, cfg: VideoConfig, me
             records.append(_track_record(found, t, views, len(records) + 1))
             kept.append(t)
     n_sized = len(records) - n0
-    records, kept, _ = drop_duplicates(records, kept, cfg.duplicate_frac)
+    records, kept, n_twice = drop_duplicates(records, kept, cfg.duplicate_frac)
     log.info(
-        "%d track(s) held two touching fruits: %d of their fruits sized, %d counted",
+        "%d track(s) held two touching fruits: %d of their fruits sized, %d more counted (%d "
+        "found twice)",
         len(splits),
         n_sized,
         len(records) - n0,
+        n_twice,
     )
     return views, tracks, records, kept, n_out - len(splits) + n_new - n_sized
 
