@@ -37,8 +37,7 @@ def simulated_realism(path: str | Path) -> str | None:
     at ``path`` (a sequence folder, a recording, or one frame's colour image), or None where
     ``path`` is not pomona's simulator's (no ``truth.json`` of a simulated RGB-D format beside
     it, or one that cannot be read). A ``truth.json`` that records no realism (``pomona synth
-    azure``'s, and the orchard's bare sequences') is taken as ``"ideal"``: those are made only
-    with today's sensor models."""
+    azure``'s) is taken as ``"ideal"``: those are made only with today's sensor models."""
     truth = _truth_beside(Path(path))
     if truth is None:
         return None
