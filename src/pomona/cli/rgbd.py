@@ -175,7 +175,9 @@ def _run_options(p) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def build_config(args: argparse.Namespace):
+def build_config(args: argparse.Namespace, profile: str | None = None):
+    """The road's settings from the command line; ``profile``: the sizing profile already
+    resolved (:func:`chosen_profile`), else resolved here."""
     from pomona.errors import InputError
     from pomona.pipelines.rgbd import RGBDConfig
     from pomona.rgbd.separate import SeparateConfig
@@ -210,7 +212,9 @@ def build_config(args: argparse.Namespace):
                 "never" if args.no_cluster else args.cluster
             ]
         ),
-        sizing=sizing_options(chosen_profile(args), (lo / 1000, hi / 1000), args.mask_edge_px),
+        sizing=sizing_options(
+            profile or chosen_profile(args), (lo / 1000, hi / 1000), args.mask_edge_px
+        ),
         pointnet=_pointnet(args.pointnet),
     )
 
@@ -364,8 +368,8 @@ def run(args: argparse.Namespace) -> int:
     from pomona.rgbd.track import track_profile
 
     opencv_single_thread()
-    config = build_config(args)
     profile = chosen_profile(args)
+    config = build_config(args, profile)
     frames, label = frames_from_args(args)
     if args.sizing == "auto" and not args.quiet:
         what = "" if profile == "ideal" else "not "

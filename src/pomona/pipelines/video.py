@@ -49,6 +49,7 @@ from pomona.video.associate import (
     outline_observations,
     outline_parts,
     projected_disc,
+    share_in_disc,
 )
 from pomona.video.ball import BallConfig, ball_scale, detect_ball, instances_without_ball
 from pomona.video.calibrate import camera_from_markers
@@ -798,10 +799,7 @@ def _share_in_disc(px: np.ndarray, view: View, r: FruitRecord, pad) -> float:
     at its diameter less its stated std, in ``view``, widened by ``pad``; 0 when the fruit is
     not wholly in front of the view."""
     disc = projected_disc(view, r.center, 0.5 * max(r.diameter - r.diameter_std, 0.0))
-    if disc is None:
-        return 0.0
-    reach = pad[0] * disc[1] + pad[1]
-    return float(np.mean(np.sum((px - disc[0]) ** 2, axis=1) <= reach * reach))
+    return 0.0 if disc is None else share_in_disc(px, disc[0], disc[1], pad)
 
 
 def find_fruits(

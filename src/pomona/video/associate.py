@@ -56,6 +56,7 @@ __all__ = [
     "outline_observations",
     "outline_parts",
     "projected_disc",
+    "share_in_disc",
 ]
 
 
@@ -385,8 +386,14 @@ def _disc_match(disc: _Disc, uv: np.ndarray, rho: float, cfg: AssociateConfig) -
     fill = disc.area / (math.pi * max(rho, 0.5) ** 2)
     if not cfg.fill_range[0] <= fill <= cfg.fill_range[1]:
         return 0.0
-    reach = cfg.disc_pad[0] * rho + cfg.disc_pad[1]
-    d2 = np.sum((disc.pixels - uv) ** 2, axis=1)
+    return share_in_disc(disc.pixels, uv, rho, cfg.disc_pad)
+
+
+def share_in_disc(pixels: np.ndarray, uv: np.ndarray, rho: float, pad) -> float:
+    """The share of ``pixels`` ((N, 2) u, v) within the disc of centre ``uv`` (2,) and radius
+    ``rho`` pixels widened to ``pad[0] * rho + pad[1]`` (:attr:`AssociateConfig.disc_pad`)."""
+    reach = pad[0] * rho + pad[1]
+    d2 = np.sum((pixels - uv) ** 2, axis=1)
     return float(np.mean(d2 <= reach * reach))
 
 
