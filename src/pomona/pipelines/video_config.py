@@ -202,7 +202,7 @@ class VideoConfig:
             P 0.931. With the true masks (4, 2.0) one fruit more (R 0.923 -> 0.932) but RMSE
             3.03 -> 3.67 mm: off there. Outside the regime it was chosen in it can add false
             fruits: the 2 s test clip at a 427x240 working resolution two (seed 7's 1080p walk
-            at every frame one, before ``unsized_span_deg``).
+            at every frame one, seen over 10 degrees: ``unsized_span_deg`` stops it).
         unsized_sep: see ``unsized_views`` (a second track of a counted fruit lies within
             about one sum of radii of it; on the validation videos 1.5 let one such through).
         unsized_span_deg: such a track's keyframes must also see it from directions at least
